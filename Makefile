@@ -1,0 +1,67 @@
+# recon — reproducible analysis of satellite rotational motion.
+# `make reports` sets everything up and runs the chapter notebooks on the embedded data;
+# `make test` runs the test suite (what CI runs).
+.DEFAULT_GOAL := help
+SHELL := /bin/bash
+
+PY_SYS    ?= python3
+VENV      := .venv
+PY        := $(VENV)/bin/python
+STAMP     := $(VENV)/.installed
+CACHE     := $(CURDIR)/.cache
+# Hermetic runs: every tool keeps its caches and config inside the repository.
+export MPLCONFIGDIR        := $(CACHE)/matplotlib
+export IPYTHONDIR          := $(CACHE)/ipython
+export JUPYTER_CONFIG_DIR  := $(CACHE)/jupyter/config
+export JUPYTER_DATA_DIR    := $(CACHE)/jupyter/data
+export JUPYTER_RUNTIME_DIR := $(CACHE)/jupyter/runtime
+export NUMBA_CACHE_DIR     := $(CACHE)/numba
+export JUPYTER_PLATFORM_DIRS := 1
+export PYDEVD_DISABLE_FILE_VALIDATION := 1
+
+TELEMETRY ?= data/foton_m3/telemetry.nc
+PARAMS    ?= params/foton_m3.yaml
+OUT       ?= reports
+KERNEL    := recon
+NOTEBOOKS := 00_models 01_data ch3_magnetometers ch1_lsq
+
+.PHONY: help setup test test-all lint data reports bench clean
+
+help: ## list the targets
+	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-10s %s\n",$$1,$$2}'
+
+$(STAMP): environment.txt pyproject.toml
+	@test -x $(PY) || $(PY_SYS) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check -r environment.txt
+	$(PY) -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
+	$(PY) -m ipykernel install --prefix $(VENV) --name $(KERNEL) --display-name "Python (recon)" >/dev/null
+	@touch $@
+
+setup: $(STAMP) ## create .venv from environment.txt (if missing), install recon and its Jupyter kernel
+
+test: $(STAMP) ## run the fast test suite (what CI runs)
+	$(PY) -m pytest -q -p no:cacheprovider
+
+test-all: $(STAMP) ## run every test, slow accuracy runs included
+	$(PY) -m pytest -q -p no:cacheprovider -m "slow or not slow"
+
+lint: $(STAMP) ## ruff
+	$(VENV)/bin/ruff check recon tests
+
+data: $(STAMP) ## (re)generate the simulated data sets that are missing
+	$(PY) -m recon.simulate --all --missing-only
+
+reports: $(STAMP) data ## run every chapter notebook on TELEMETRY/PARAMS, products to OUT
+	@mkdir -p $(OUT)
+	@for nb in $(NOTEBOOKS); do \
+	  echo "== $$nb"; \
+	  $(PY) -m papermill -k $(KERNEL) --cwd notebooks notebooks/$$nb.ipynb $(OUT)/$$nb.ipynb \
+	    -p telemetry $(abspath $(TELEMETRY)) -p params $(abspath $(PARAMS)) -p out_dir $(abspath $(OUT)) || exit 1; \
+	done
+
+bench: $(STAMP) ## speed benchmarks (ratios against a baseline in the same process)
+	$(PY) -m recon.bench
+
+clean: ## remove generated reports and caches (keeps .venv and data)
+	rm -rf $(CACHE) .pytest_cache .ruff_cache .hypothesis
+	find reports -mindepth 1 ! -name README.md -delete
