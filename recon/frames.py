@@ -82,10 +82,9 @@ def geodetic_from_greenwich(r_greenwich):
     lat = np.arctan2(z, p * (1.0 - e2))
     for _ in range(5):
         n = WGS84_A / np.sqrt(1.0 - e2 * np.sin(lat) ** 2)
-        h = p / np.cos(lat) - n
-        lat = np.arctan2(z, p * (1.0 - e2 * n / (n + h)))
-    n = WGS84_A / np.sqrt(1.0 - e2 * np.sin(lat) ** 2)
-    h = p / np.cos(lat) - n
+        lat = np.arctan2(z + e2 * n * np.sin(lat), p)
+    # this form of the height stays regular at the poles
+    h = p * np.cos(lat) + z * np.sin(lat) - WGS84_A * np.sqrt(1.0 - e2 * np.sin(lat) ** 2)
     return lat, lon, h
 
 

@@ -1,0 +1,153 @@
+"""Rotational motion: Euler's equations with gravity-gradient, aerodynamic, gyrostatic and
+magnetic-dipole torques, and the quaternion kinematics of body x relative to the Greenwich
+frame Y (METHODS.md §1a).
+
+State y = (q, ω): q (4) body → Greenwich (scalar-first), ω (3) absolute angular velocity in x.
+
+    I ω̇ + ω × (I ω + k) = M_gg + M_a + M_m                         (Euler, gyrostat k)
+    q̇ = ½ q ⊗ (0, ω − Gᵀ ω_E e3)                                   (kinematics, G = R(q))
+    M_gg = 3 μ / |r|⁵ · r_x × I r_x                                  (gravity gradient)
+    M_a  = ρ |v_x| · v_x × p,   p = ½ C_D S c  [m³]                  (restoring aerodynamic)
+    M_m  = m × B_x,             B in tesla                            (own magnetic dipole)
+
+r_x, v_x, B_x are the Greenwich position, velocity relative to the (co-rotating) atmosphere and
+field expressed in x. The model parameters θ = (p, k, m) ∈ R⁹ enter linearly, which keeps their
+sensitivities cheap. All Jacobians are analytic (tests compare them with finite differences).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .constants import GM_EARTH, OMEGA_EARTH
+
+N_STATE = 7
+N_PARAM = 9
+PARAM_NAMES = ("aero_p1", "aero_p2", "aero_p3", "gyro_k1", "gyro_k2", "gyro_k3", "dipole_m1", "dipole_m2", "dipole_m3")
+PARAM_UNITS = ("m3",) * 3 + ("kg m2 s-1",) * 3 + ("A m2",) * 3
+_WE = np.array([0.0, 0.0, OMEGA_EARTH])
+
+
+def skew(a):
+    """[a]× with [a]× b = a × b."""
+    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+
+
+def xi(q):
+    """4×3 Ξ(q) with q ⊗ (0, w) = Ξ(q) w."""
+    q0, q1, q2, q3 = q
+    return np.array([[-q1, -q2, -q3], [q0, -q3, q2], [q3, q0, -q1], [-q2, q1, q0]])
+
+
+def to_body(q, u):
+    """R(q)ᵀ u for a (possibly non-unit) q, quadratic in q as in the matrix formula."""
+    q0, qv = q[0], q[1:]
+    return (q0 * q0 - qv @ qv) * u + 2.0 * (qv @ u) * qv - 2.0 * q0 * np.cross(qv, u)
+
+
+def to_body_jacobian(q, u):
+    """∂(R(q)ᵀ u)/∂q, 3×4."""
+    q0, qv = q[0], q[1:]
+    j = np.empty((3, 4))
+    j[:, 0] = 2.0 * q0 * u - 2.0 * np.cross(qv, u)
+    j[:, 1:] = -2.0 * np.outer(u, qv) + 2.0 * (qv @ u) * np.eye(3) + 2.0 * np.outer(qv, u) + 2.0 * q0 * skew(u)
+    return j
+
+
+@dataclass
+class Torques:
+    """Which torques act (each can be switched off, e.g. for invariant tests)."""
+
+    gravity_gradient: bool = True
+    aerodynamic: bool = True
+    gyrostatic: bool = True
+    magnetic: bool = True
+
+
+@dataclass
+class RigidBody:
+    """Principal moments of inertia [kg m²] and the torque switches."""
+
+    inertia_kgm2: np.ndarray
+    torques: Torques = field(default_factory=Torques)
+    gm: float = GM_EARTH
+
+    def __post_init__(self):
+        self.inertia_kgm2 = np.asarray(self.inertia_kgm2, dtype=float)
+        i = self.inertia_kgm2
+        if i.shape != (3,) or np.any(i <= 0) or not np.all(np.isfinite(i)):
+            raise ValueError(f"inertia must be three positive principal moments, got {i}")
+        if i[0] > i[1] + i[2] or i[1] > i[0] + i[2] or i[2] > i[0] + i[1]:
+            raise ValueError(f"principal moments {i} violate the triangle inequality of a rigid body")
+
+
+def rhs(t, y, theta, body: RigidBody, env, jacobian=False):
+    """f(t, y; θ) and, with ``jacobian``, (∂f/∂y 7×7, ∂f/∂θ 7×9).
+
+    ``env`` is a :class:`recon.environment.Environment` (or ``None`` when no torque needs it).
+    """
+    q, w = y[:4], y[4:7]
+    inertia = body.inertia_kgm2
+    tq = body.torques
+    p, k, m = theta[0:3], theta[3:6], theta[6:9]
+    torque = np.zeros(3)
+    dm_dq = np.zeros((3, 4))
+    dm_dth = np.zeros((3, N_PARAM))
+    if env is not None and (tq.gravity_gradient or tq.aerodynamic or tq.magnetic):
+        r_g, v_g, rho, b_g = env.at(t)
+        if tq.gravity_gradient:
+            rb = to_body(q, r_g)
+            rn = np.linalg.norm(r_g)
+            c = 3.0 * body.gm / rn**5
+            irb = inertia * rb
+            torque += c * np.cross(rb, irb)
+            if jacobian:
+                dm_dq += c * (skew(rb) @ np.diag(inertia) - skew(irb)) @ to_body_jacobian(q, r_g)
+        if tq.aerodynamic:
+            vb = to_body(q, v_g)
+            s = rho * np.linalg.norm(v_g)
+            torque += s * np.cross(vb, p)
+            if jacobian:
+                dm_dq += -s * skew(p) @ to_body_jacobian(q, v_g)
+                dm_dth[:, 0:3] = s * skew(vb)
+        if tq.magnetic:
+            b_t = b_g * 1e-9
+            bb = to_body(q, b_t)
+            torque += np.cross(m, bb)
+            if jacobian:
+                dm_dq += skew(m) @ to_body_jacobian(q, b_t)
+                dm_dth[:, 6:9] = -skew(bb)
+    h = inertia * w + (k if tq.gyrostatic else 0.0)
+    wdot = (torque - np.cross(w, h)) / inertia
+    w_e_body = to_body(q, _WE)
+    w_rel = w - w_e_body
+    qdot = 0.5 * xi(q) @ w_rel
+    f = np.concatenate([qdot, wdot])
+    if not jacobian:
+        return f
+    a = np.zeros((N_STATE, N_STATE))
+    b = np.zeros((N_STATE, N_PARAM))
+    x = xi(q)
+    # q̇ = ½ Ξ(q) w_rel: Ξ is linear in q, so ∂(Ξ(q) w)/∂q = Ω(w)
+    om = np.array([[0, -w_rel[0], -w_rel[1], -w_rel[2]], [w_rel[0], 0, w_rel[2], -w_rel[1]],
+                   [w_rel[1], -w_rel[2], 0, w_rel[0]], [w_rel[2], w_rel[1], -w_rel[0], 0]])
+    a[0:4, 0:4] = 0.5 * om - 0.5 * x @ to_body_jacobian(q, _WE)
+    a[0:4, 4:7] = 0.5 * x
+    a[4:7, 0:4] = dm_dq / inertia[:, None]
+    a[4:7, 4:7] = (-skew(w) @ np.diag(inertia) + skew(h)) / inertia[:, None]
+    b[4:7, :] = dm_dth / inertia[:, None]
+    if tq.gyrostatic:
+        b[4:7, 3:6] = -skew(w) / inertia[:, None]
+    return f, a, b
+
+
+def kinetic_energy(w, inertia):
+    """½ ωᵀ I ω [J] (absolute rotation)."""
+    return 0.5 * np.sum(np.asarray(inertia) * np.asarray(w) ** 2, axis=-1)
+
+
+def angular_momentum_body(w, inertia, k=0.0):
+    """I ω + k in body axes [kg m²/s]."""
+    return np.asarray(inertia) * np.asarray(w) + k

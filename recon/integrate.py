@@ -1,0 +1,112 @@
+"""DOP853 integration of the attitude equations together with their variational equations,
+with dense output (METHODS.md §1a, "Integration").
+
+The estimation vector is z = (δφ, ω0, θ): δφ (3) a small body-frame rotation of the initial
+attitude about a reference quaternion, q(t0) = q_ref ⊗ exp(δφ/2) — three independent
+parameters, so the unit norm holds exactly —, ω0 (3) the initial absolute angular velocity and
+θ (9) the torque parameters of :mod:`recon.dynamics`. Alongside y = (q, ω) we integrate
+S = ∂y/∂z (7×15):  Ṡ = ∂f/∂y S + [0 | ∂f/∂θ],  S(t0) = [½ Ξ(q_ref), 0, 0; 0, I, 0].
+
+``AttitudeSolution.state(t)`` and ``.sensitivity(t)`` evaluate the DOP853 dense-output
+polynomials (7th order) at any, vectorised, times in the span: model measurements at every
+sample time come from these polynomials, not from integrating to each sample.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from . import dynamics
+from . import quaternion as quat
+
+N_Z = 6 + dynamics.N_PARAM
+Z_NAMES = ("dphi1", "dphi2", "dphi3", "omega1", "omega2", "omega3") + dynamics.PARAM_NAMES
+
+
+@dataclass
+class AttitudeSolution:
+    """Dense solution of the attitude equations over [t0, t1] (seconds from ``epoch``)."""
+
+    epoch: np.datetime64
+    t0: float
+    t1: float
+    solution: object = field(repr=False)
+    with_sensitivity: bool
+    nfev: int
+    n_steps: int
+
+    def _eval(self, t):
+        t = np.asarray(t, dtype=float)
+        lo, hi = min(self.t0, self.t1), max(self.t0, self.t1)
+        if np.any((t < lo - 1e-6) | (t > hi + 1e-6)):
+            raise ValueError(f"time outside the integrated span {lo:g}…{hi:g} s")
+        return np.moveaxis(self.solution(t), 0, -1)
+
+    def state(self, t):
+        """(q body→Greenwich, ω rad/s) at times t; shapes (..., 4), (..., 3)."""
+        y = self._eval(t)
+        return y[..., 0:4], y[..., 4:7]
+
+    def sensitivity(self, t):
+        """∂(q, ω)/∂z at times t, shape (..., 7, 15)."""
+        if not self.with_sensitivity:
+            raise ValueError("this solution was integrated without variational equations")
+        y = self._eval(t)
+        return y[..., 7:].reshape(y.shape[:-1] + (dynamics.N_STATE, N_Z))
+
+
+def initial_sensitivity(q_ref):
+    """S(t0) for q(t0) = q_ref ⊗ exp(δφ/2), ω(t0) = ω0."""
+    s = np.zeros((dynamics.N_STATE, N_Z))
+    s[0:4, 0:3] = 0.5 * dynamics.xi(q_ref)
+    s[4:7, 3:6] = np.eye(3)
+    return s
+
+
+def integrate_attitude(body: dynamics.RigidBody, env, t0, q0, w0, theta, t1, *, sensitivities=True,
+                       rtol=1e-10, atol_q=1e-12, atol_w=1e-14, atol_s=1e-9, epoch=None,
+                       max_step=np.inf) -> AttitudeSolution:
+    """Integrate from (q0, ω0) at t0 to t1 (either direction); DOP853 with dense output.
+
+    Raises ``ValueError`` on non-finite input and ``RuntimeError`` if the integrator cannot
+    finish the interval.
+    """
+    q0 = np.asarray(q0, float)
+    w0 = np.asarray(w0, float)
+    theta = np.asarray(theta, float)
+    if q0.shape != (4,) or w0.shape != (3,) or theta.shape != (dynamics.N_PARAM,):
+        raise ValueError("q0, ω0, θ must have 4, 3 and 9 components")
+    if not (np.all(np.isfinite(q0)) and np.all(np.isfinite(w0)) and np.all(np.isfinite(theta))):
+        raise ValueError(f"non-finite initial state or parameters: q0={q0}, ω0={w0}, θ={theta}")
+    if not np.isfinite(t1 - t0) or t1 == t0:
+        raise ValueError(f"bad integration interval {t0}…{t1}")
+    if env is not None:
+        env.check_span(t0, t1)
+    q0 = quat.normalize(q0)
+    y0 = np.concatenate([q0, w0])
+    n = dynamics.N_STATE
+    atol = np.concatenate([np.full(4, atol_q), np.full(3, atol_w)])
+    if sensitivities:
+        y0 = np.concatenate([y0, initial_sensitivity(q0).ravel()])
+        atol = np.concatenate([atol, np.full(n * N_Z, atol_s)])
+
+        def fun(t, y):
+            f, a, b = dynamics.rhs(t, y[:n], theta, body, env, jacobian=True)
+            s = y[n:].reshape(n, N_Z)
+            ds = a @ s
+            ds[:, 6:] += b
+            return np.concatenate([f, ds.ravel()])
+    else:
+
+        def fun(t, y):
+            return dynamics.rhs(t, y, theta, body, env)
+
+    sol = solve_ivp(fun, (float(t0), float(t1)), y0, method="DOP853", rtol=rtol, atol=atol,
+                    dense_output=True, max_step=max_step)
+    if sol.status != 0:
+        raise RuntimeError(f"attitude integration stopped at t = {sol.t[-1]:.1f} s (target {t1}): {sol.message}")
+    return AttitudeSolution(epoch if epoch is not None else getattr(env, "epoch", None), float(t0), float(t1),
+                            sol.sol, sensitivities, sol.nfev, len(sol.t) - 1)
