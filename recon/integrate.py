@@ -67,7 +67,7 @@ def initial_sensitivity(q_ref):
 
 
 def integrate_attitude(body: dynamics.RigidBody, env, t0, q0, w0, theta, t1, *, sensitivities=True,
-                       rtol=1e-10, atol_q=1e-12, atol_w=1e-14, atol_s=1e-9, epoch=None,
+                       rtol=1e-10, atol_q=1e-13, atol_w=1e-15, atol_s=1e-9, epoch=None,
                        max_step=np.inf) -> AttitudeSolution:
     """Integrate from (q0, ω0) at t0 to t1 (either direction); DOP853 with dense output.
 
