@@ -5,14 +5,17 @@ frame Y (METHODS.md §1a).
 State y = (q, ω): q (4) body → Greenwich (scalar-first), ω (3) absolute angular velocity in x.
 
     I ω̇ + ω × (I ω + k) = M_gg + M_a + M_m                         (Euler, gyrostat k)
-    q̇ = ½ q ⊗ (0, ω − Gᵀ ω_E e3)                                   (kinematics, G = R(q))
+    q̇ = ½ q ⊗ (0, ω − Gᵀ ω_E e3) + κ (1 − |q|²) q                  (kinematics, G = R(q))
     M_gg = 3 μ / |r|⁵ · r_x × I r_x                                  (gravity gradient)
     M_a  = ρ |v_x| · v_x × p,   p = ½ C_D S c  [m³]                  (restoring aerodynamic)
     M_m  = m × B_x,             B in tesla                            (own magnetic dipole)
+    M_0  = const in x                                                (body-fixed torque, KIAM 2007-32)
 
 r_x, v_x, B_x are the Greenwich position, velocity relative to the (co-rotating) atmosphere and
-field expressed in x. The model parameters θ = (p, k, m) ∈ R⁹ enter linearly, which keeps their
-sensitivities cheap. All Jacobians are analytic (tests compare them with finite differences).
+field expressed in x. The model parameters θ = (p, k, m, M_0) ∈ R¹² enter linearly, which keeps their
+sensitivities cheap. The term κ(1 − |q|²) q (κ = 1e-3 s⁻¹) vanishes on the unit sphere and
+pulls integration error in the norm back to it (a Baumgarte-type stabilisation), so that the
+norm drift stays bounded instead of accumulating. All Jacobians are analytic (tests compare them with finite differences).
 """
 
 from __future__ import annotations
@@ -24,10 +27,12 @@ import numpy as np
 from .constants import GM_EARTH, OMEGA_EARTH
 
 N_STATE = 7
-N_PARAM = 9
-PARAM_NAMES = ("aero_p1", "aero_p2", "aero_p3", "gyro_k1", "gyro_k2", "gyro_k3", "dipole_m1", "dipole_m2", "dipole_m3")
-PARAM_UNITS = ("m3",) * 3 + ("kg m2 s-1",) * 3 + ("A m2",) * 3
+N_PARAM = 12
+PARAM_NAMES = ("aero_p1", "aero_p2", "aero_p3", "gyro_k1", "gyro_k2", "gyro_k3", "dipole_m1", "dipole_m2", "dipole_m3",
+               "torque_m1", "torque_m2", "torque_m3")
+PARAM_UNITS = ("m3",) * 3 + ("kg m2 s-1",) * 3 + ("A m2",) * 3 + ("N m",) * 3
 _WE = np.array([0.0, 0.0, OMEGA_EARTH])
+NORM_GAIN = 1e-3  # κ [1/s]
 
 
 def skew(a):
@@ -64,6 +69,7 @@ class Torques:
     aerodynamic: bool = True
     gyrostatic: bool = True
     magnetic: bool = True
+    constant: bool = True
 
 
 @dataclass
@@ -84,7 +90,7 @@ class RigidBody:
 
 
 def rhs(t, y, theta, body: RigidBody, env, jacobian=False):
-    """f(t, y; θ) and, with ``jacobian``, (∂f/∂y 7×7, ∂f/∂θ 7×9).
+    """f(t, y; θ) and, with ``jacobian``, (∂f/∂y 7×7, ∂f/∂θ 7×12).
 
     ``env`` is a :class:`recon.environment.Environment` (or ``None`` when no torque needs it).
     """
@@ -92,7 +98,7 @@ def rhs(t, y, theta, body: RigidBody, env, jacobian=False):
     inertia = body.inertia_kgm2
     tq = body.torques
     p, k, m = theta[0:3], theta[3:6], theta[6:9]
-    torque = np.zeros(3)
+    torque = np.array(theta[9:12], dtype=float) if tq.constant else np.zeros(3)
     dm_dq = np.zeros((3, 4))
     dm_dth = np.zeros((3, N_PARAM))
     if env is not None and (tq.gravity_gradient or tq.aerodynamic or tq.magnetic):
@@ -123,7 +129,8 @@ def rhs(t, y, theta, body: RigidBody, env, jacobian=False):
     wdot = (torque - np.cross(w, h)) / inertia
     w_e_body = to_body(q, _WE)
     w_rel = w - w_e_body
-    qdot = 0.5 * xi(q) @ w_rel
+    norm_err = 1.0 - q @ q
+    qdot = 0.5 * xi(q) @ w_rel + NORM_GAIN * norm_err * q
     f = np.concatenate([qdot, wdot])
     if not jacobian:
         return f
@@ -133,10 +140,12 @@ def rhs(t, y, theta, body: RigidBody, env, jacobian=False):
     # q̇ = ½ Ξ(q) w_rel: Ξ is linear in q, so ∂(Ξ(q) w)/∂q = Ω(w)
     om = np.array([[0, -w_rel[0], -w_rel[1], -w_rel[2]], [w_rel[0], 0, w_rel[2], -w_rel[1]],
                    [w_rel[1], -w_rel[2], 0, w_rel[0]], [w_rel[2], w_rel[1], -w_rel[0], 0]])
-    a[0:4, 0:4] = 0.5 * om - 0.5 * x @ to_body_jacobian(q, _WE)
+    a[0:4, 0:4] = 0.5 * om - 0.5 * x @ to_body_jacobian(q, _WE) + NORM_GAIN * (norm_err * np.eye(4) - 2.0 * np.outer(q, q))
     a[0:4, 4:7] = 0.5 * x
     a[4:7, 0:4] = dm_dq / inertia[:, None]
     a[4:7, 4:7] = (-skew(w) @ np.diag(inertia) + skew(h)) / inertia[:, None]
+    if tq.constant:
+        dm_dth[:, 9:12] = np.eye(3)
     b[4:7, :] = dm_dth / inertia[:, None]
     if tq.gyrostatic:
         b[4:7, 3:6] = -skew(w) / inertia[:, None]

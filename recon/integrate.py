@@ -4,8 +4,8 @@ with dense output (METHODS.md §1a, "Integration").
 The estimation vector is z = (δφ, ω0, θ): δφ (3) a small body-frame rotation of the initial
 attitude about a reference quaternion, q(t0) = q_ref ⊗ exp(δφ/2) — three independent
 parameters, so the unit norm holds exactly —, ω0 (3) the initial absolute angular velocity and
-θ (9) the torque parameters of :mod:`recon.dynamics`. Alongside y = (q, ω) we integrate
-S = ∂y/∂z (7×15):  Ṡ = ∂f/∂y S + [0 | ∂f/∂θ],  S(t0) = [½ Ξ(q_ref), 0, 0; 0, I, 0].
+θ (12) the torque parameters of :mod:`recon.dynamics`. Alongside y = (q, ω) we integrate
+S = ∂y/∂z (7×18):  Ṡ = ∂f/∂y S + [0 | ∂f/∂θ],  S(t0) = [½ Ξ(q_ref), 0, 0; 0, I, 0].
 
 ``AttitudeSolution.state(t)`` and ``.sensitivity(t)`` evaluate the DOP853 dense-output
 polynomials (7th order) at any, vectorised, times in the span: model measurements at every
@@ -51,7 +51,7 @@ class AttitudeSolution:
         return y[..., 0:4], y[..., 4:7]
 
     def sensitivity(self, t):
-        """∂(q, ω)/∂z at times t, shape (..., 7, 15)."""
+        """∂(q, ω)/∂z at times t, shape (..., 7, 18)."""
         if not self.with_sensitivity:
             raise ValueError("this solution was integrated without variational equations")
         y = self._eval(t)
@@ -78,7 +78,7 @@ def integrate_attitude(body: dynamics.RigidBody, env, t0, q0, w0, theta, t1, *, 
     w0 = np.asarray(w0, float)
     theta = np.asarray(theta, float)
     if q0.shape != (4,) or w0.shape != (3,) or theta.shape != (dynamics.N_PARAM,):
-        raise ValueError("q0, ω0, θ must have 4, 3 and 9 components")
+        raise ValueError(f"q0, ω0, θ must have 4, 3 and {dynamics.N_PARAM} components")
     if not (np.all(np.isfinite(q0)) and np.all(np.isfinite(w0)) and np.all(np.isfinite(theta))):
         raise ValueError(f"non-finite initial state or parameters: q0={q0}, ω0={w0}, θ={theta}")
     if not np.isfinite(t1 - t0) or t1 == t0:

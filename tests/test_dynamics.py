@@ -9,14 +9,14 @@ from recon.constants import GM_EARTH, OMEGA_EARTH
 from recon.environment import Environment
 from tests.conftest import EPOCH
 
-FREE = dynamics.Torques(False, False, False, False)
+FREE = dynamics.Torques(False, False, False, False, False)
 Q0 = quat.normalize(np.array([0.3, 0.5, -0.2, 0.7]))
 
 
 def test_torque_free_energy_and_momentum_one_day():
     body = dynamics.RigidBody([600.0, 2400.0, 2500.0], FREE)
     w0 = np.deg2rad([0.5, 0.15, -0.1])
-    sol = integrate.integrate_attitude(body, None, 0.0, Q0, w0, np.zeros(9), 86400.0, sensitivities=False,
+    sol = integrate.integrate_attitude(body, None, 0.0, Q0, w0, np.zeros(dynamics.N_PARAM), 86400.0, sensitivities=False,
                                        rtol=1e-12, atol_q=1e-14, atol_w=1e-16, epoch=EPOCH)
     t = np.linspace(0, 86400, 500)
     q, w = sol.state(t)
@@ -35,7 +35,7 @@ def test_symmetric_top_closed_form():
     a, c = 2000.0, 700.0
     body = dynamics.RigidBody([a, a, c], FREE)
     w0 = np.array([2e-3, -1e-3, 1.5e-2])
-    sol = integrate.integrate_attitude(body, None, 0.0, Q0, w0, np.zeros(9), 20000.0, sensitivities=False,
+    sol = integrate.integrate_attitude(body, None, 0.0, Q0, w0, np.zeros(dynamics.N_PARAM), 20000.0, sensitivities=False,
                                        rtol=1e-12, atol_q=1e-14, atol_w=1e-16, epoch=EPOCH)
     t = np.linspace(0, 20000, 300)
     _, w = sol.state(t)
@@ -71,9 +71,9 @@ def test_gravity_gradient_jacobi_integral():
     orb = CircularOrbit(6.65e6, np.deg2rad(63.0), EPOCH)
     t1 = 3 * 5400.0
     env = Environment.from_orbit(orb, 0.0, t1, field=False, step_s=5.0)
-    body = dynamics.RigidBody([600.0, 2400.0, 2500.0], dynamics.Torques(True, False, False, False))
+    body = dynamics.RigidBody([600.0, 2400.0, 2500.0], dynamics.Torques(True, False, False, False, False))
     w0 = np.deg2rad([0.2, 0.05, 0.07])
-    sol = integrate.integrate_attitude(body, env, 0.0, Q0, w0, np.zeros(9), t1, sensitivities=False,
+    sol = integrate.integrate_attitude(body, env, 0.0, Q0, w0, np.zeros(dynamics.N_PARAM), t1, sensitivities=False,
                                        rtol=1e-12, atol_q=1e-14, atol_w=1e-16)
     t = np.linspace(0, t1, 400)
     q, w = sol.state(t)
@@ -97,7 +97,7 @@ def full_env(foton_orbit):
     return Environment.from_orbit(foton_orbit, 0.0, 3000.0, density=gost_density_function(EPOCH, (0, 3000.0)))
 
 
-THETA = np.array([0.3, 0.02, -0.01, 0.5, -0.3, 0.2, 5.0, -3.0, 2.0])
+THETA = np.array([0.3, 0.02, -0.01, 0.5, -0.3, 0.2, 5.0, -3.0, 2.0, 3e-5, 2e-6, -1e-6])
 W0 = np.deg2rad([0.3, 0.05, -0.08])
 BODY = dynamics.RigidBody([600.0, 2400.0, 2500.0])
 
@@ -111,14 +111,14 @@ def test_jacobians_against_finite_differences(full_env):
         fd = (dynamics.rhs(100.0, y + e, THETA, BODY, full_env) - dynamics.rhs(100.0, y - e, THETA, BODY, full_env)) / (2 * e[j])
         assert np.allclose(fd, a[:, j], rtol=1e-6, atol=1e-12 * np.abs(a).max())
     for j in range(9):
-        e = np.zeros(9)
+        e = np.zeros(dynamics.N_PARAM)
         e[j] = 1e-3
         fd = (dynamics.rhs(100.0, y, THETA + e, BODY, full_env) - dynamics.rhs(100.0, y, THETA - e, BODY, full_env)) / 2e-3
         assert np.allclose(fd, b[:, j], rtol=1e-6, atol=1e-14)
 
 
 def test_variational_equations_against_finite_differences(full_env):
-    """Sensitivities to all 15 estimated quantities vs 4th-order central differences: ≤ 1e-6 relative."""
+    """Sensitivities to all 18 estimated quantities vs 4th-order central differences: ≤ 1e-6 relative."""
     tight = dict(rtol=1e-12, atol_q=1e-14, atol_w=1e-16)
     t1 = 3000.0
     sol = integrate.integrate_attitude(BODY, full_env, 0.0, Q0, W0, THETA, t1, atol_s=1e-12, **tight)
@@ -131,10 +131,10 @@ def test_variational_equations_against_finite_differences(full_env):
         return np.concatenate(out.state(ts), axis=1)
 
     # large enough that integration noise (~1e-10 after 3000 s) stays small, O(h⁴) truncation negligible
-    steps = [1e-3] * 3 + [1e-5] * 3 + [1e-2] * 6 + [1e-1] * 3
+    steps = [1e-3] * 3 + [1e-5] * 3 + [1e-2] * 6 + [1e-1] * 3 + [1e-6] * 3
     worst = 0.0
-    for j in range(15):
-        e = np.zeros(15)
+    for j in range(integrate.N_Z):
+        e = np.zeros(integrate.N_Z)
         e[j] = steps[j]
         fd = (8 * (run(e) - run(-e)) - (run(2 * e) - run(-2 * e))) / (12 * steps[j])
         worst = max(worst, np.abs(fd - s[:, :, j]).max() / np.abs(s[:, :, j]).max())
@@ -172,9 +172,9 @@ def test_bad_input():
         dynamics.RigidBody([1.0, 1.0, 5.0])
     body = dynamics.RigidBody([600.0, 2400.0, 2500.0], FREE)
     with pytest.raises(ValueError, match="non-finite"):
-        integrate.integrate_attitude(body, None, 0.0, Q0, [np.nan, 0, 0], np.zeros(9), 10.0)
+        integrate.integrate_attitude(body, None, 0.0, Q0, [np.nan, 0, 0], np.zeros(dynamics.N_PARAM), 10.0)
     with pytest.raises(ValueError, match="components"):
-        integrate.integrate_attitude(body, None, 0.0, Q0, [0, 0], np.zeros(9), 10.0)
+        integrate.integrate_attitude(body, None, 0.0, Q0, [0, 0], np.zeros(dynamics.N_PARAM), 10.0)
     env_short = Environment.from_orbit(CircularOrbit(6.7e6, 1.0, EPOCH), 0.0, 100.0, field=False, margin_s=0)
     with pytest.raises(ValueError, match="outside the environment"):
-        integrate.integrate_attitude(dynamics.RigidBody([600.0, 2400.0, 2500.0]), env_short, 0.0, Q0, W0, np.zeros(9), 500.0)
+        integrate.integrate_attitude(dynamics.RigidBody([600.0, 2400.0, 2500.0]), env_short, 0.0, Q0, W0, np.zeros(dynamics.N_PARAM), 500.0)

@@ -1,0 +1,68 @@
+# Foton M-3 (NORAD 32058, COSPAR 2007-040A), 2007-09-14 11:00 → 2007-09-26 07:58 UTC.
+# Estimator parameters (read by every method) and, under `simulation:`, the truth of the
+# embedded simulated flight (read only by recon.simulate). Values marked `# assumed` are not
+# published; they are plausible for a 6.5-t, 5.9-m capsule and chosen as explained beside them.
+satellite: Foton M-3
+norad_id: 32058
+mass_kg: 6535.0                       # published: ~6400-6535 kg
+inertia_kgm2: [3740.0, 7980.0, 7690.0]  # assumed: prolate, x1 = long axis (order of KIAM Foton-M models)
+magnetometers:                        # v_body = M v_sensor
+  M1:
+    sensor_to_body: [[1, 0, 0], [0, 1, 0], [0, 0, 1]]
+    use: true
+    noise_nT: 200.0
+  M2:
+    sensor_to_body: [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    use: true
+    noise_nT: 200.0
+  M3:                                  # DIMAC pair, sensor 1
+    sensor_to_body: [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]
+    use: true
+    noise_nT: 150.0
+  M4:                                  # DIMAC pair, sensor 2
+    sensor_to_body: [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]
+    use: true
+    noise_nT: 150.0
+gyro:
+  sensor_to_body: [[1, 0, 0], [0, 1, 0], [0, 0, 1]]
+  noise_rad_s: 1.0e-5                  # assumed
+aerodynamics:
+  ballistic_m2_kg: 0.0034              # assumed: C_D = 2.2, mean cross-section 10 m², m = 6535 kg
+  p_m3: [1.0, 0.0, 0.0]                # initial guess of p = ½ C_D S c (c = centre-of-pressure offset)
+  estimate: [true, false, false]       # only the offset along the long axis is observable in practice
+gyrostatic:
+  k_kgm2_s: [0.0, 0.0, 0.0]            # initial guess
+  estimate: [true, true, true]
+dipole:
+  m_Am2: [0.0, 0.0, 0.0]               # initial guess
+  estimate: [false, false, false]      # the refinement of the later papers; switch on to estimate
+atmosphere:
+  model: GOST R 25645.166-2004
+  indices: null                        # null: historical F10.7/Kp of the dates; or {f107: 68, f81: 70, kp: 1}
+methods:
+  lsq:
+    interval_s: 6200.0
+    overlap_s: 800.0
+    reject_sigma: 4.0
+  magnetometer_pair:
+    window_s: 10800.0
+    min_singular_ratio: 0.1
+
+simulation:                            # truth of the embedded simulated flight (recon.simulate)
+  seed: 32058
+  start: "2007-09-14T11:00:00"
+  duration_s: 1025568.0                # 11.87 d, to landing at 2007-09-26 07:58
+  # synthetic TLE from the published elements (i = 62.94°, 259-280 km, P = 89.9 min) at the
+  # flight start: the line numbers are real, the element values are ours
+  tle:
+    - "1 32058U 07040A   07257.45833333  .00040000  00000-0  45000-3 0  9998"
+    - "2 32058  62.9400 125.0000 0015500  60.0000 300.0000 16.02000000    19"
+  ballistic_m2_kg: 0.0036              # truth differs from the estimator's guess
+  inertia_kgm2: [3740.0, 7980.0, 7690.0]
+  p_m3: [1.2, 0.02, -0.01]             # truth aerodynamic parameter
+  k_kgm2_s: [0.6, -0.25, 0.15]         # truth gyrostatic moment (fans, pumps) # assumed
+  m_Am2: [12.0, -6.0, 4.0]             # truth own dipole # assumed
+  initial_omega_deg_s: [0.03, 0.01, -0.012]   # "very small rates" at separation
+  initial_quaternion: [0.5, 0.5, -0.5, 0.5]
+  # the estimator's atmosphere is GOST; the truth uses NRLMSIS 2.1 (pymsis) with the actual indices
+  truth_atmosphere: nrlmsis2.1

@@ -1,0 +1,33 @@
+"""Publication figure helpers: one style, column-width sizes, PNG + PDF output."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg") if matplotlib.get_backend().lower() == "agg" else None
+import matplotlib.pyplot as plt  # noqa: E402
+
+COLUMN_IN = 3.5
+PAGE_IN = 7.2
+
+STYLE = {
+    "font.size": 8, "axes.labelsize": 8, "axes.titlesize": 8, "legend.fontsize": 7,
+    "xtick.labelsize": 7, "ytick.labelsize": 7, "lines.linewidth": 0.8, "axes.grid": True,
+    "grid.linewidth": 0.3, "grid.alpha": 0.5, "savefig.dpi": 300, "figure.dpi": 110,
+}
+
+
+def use_style():
+    plt.rcParams.update(STYLE)
+
+
+def save(fig, out_dir, name) -> list[Path]:
+    """Write ``<out_dir>/figures/<name>.png`` and ``.pdf``; returns the paths."""
+    d = Path(out_dir) / "figures"
+    d.mkdir(parents=True, exist_ok=True)
+    paths = [d / f"{name}.png", d / f"{name}.pdf"]
+    for p in paths:
+        fig.savefig(p, bbox_inches="tight")
+    return paths

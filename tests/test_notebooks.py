@@ -1,0 +1,34 @@
+"""Smoke tests: each chapter notebook runs under papermill on a short interval."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(nb, tmp_path, **params):
+    out = tmp_path / nb
+    args = [sys.executable, "-m", "papermill", "-k", "recon", "--cwd", str(tmp_path), str(ROOT / "notebooks" / nb), str(out),
+            "-p", "out_dir", str(tmp_path)]
+    for k, v in params.items():
+        args += ["-p", k, str(v)]
+    env = dict(os.environ, MPLBACKEND="Agg")
+    res = subprocess.run(args, capture_output=True, text=True, env=env, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return json.loads(out.read_text())
+
+
+def test_notebooks_are_clean_in_git():
+    for nb in (ROOT / "notebooks").glob("*.ipynb"):
+        cells = json.loads(nb.read_text())["cells"]
+        assert not any(c.get("outputs") for c in cells if c["cell_type"] == "code"), nb.name
+        assert any("parameters" in c.get("metadata", {}).get("tags", []) for c in cells), nb.name
+
+
+def test_00_models(tmp_path):
+    _run("00_models.ipynb", tmp_path, duration_s=3000.0)
+    assert (tmp_path / "figures" / "00_free_rotation.png").exists()
+    assert (tmp_path / "figures" / "00_igrf_along_orbit.pdf").exists()
