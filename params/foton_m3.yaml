@@ -66,3 +66,15 @@ simulation:                            # truth of the embedded simulated flight 
   initial_quaternion: [0.5, 0.5, -0.5, 0.5]
   # the estimator's atmosphere is GOST; the truth uses NRLMSIS 2.1 (pymsis) with the actual indices
   truth_atmosphere: nrlmsis2.1
+  torque_Nm: [3.0e-5, 1.5e-6, -1.0e-6]  # constant body torque (KIAM 2007-32 refined model) # assumed: spins the long axis up to ~0.5 °/s in 12 d
+  mag_step_s: [5.0, 10.0]
+  quantum_nT: 16.0                     # assumed sensor resolution
+  spike_fraction: 5.0e-4
+  dropout_fraction: 3.0e-3
+  gaps: {per_day: 3.0, length_s: [300.0, 1800.0]}
+  gyro: {mode: continuous, step_s: 12.0, bias_rad_s: [2.0e-5, -1.5e-5, 1.0e-5]}
+  sensors:                             # truth of each magnetometer # assumed
+    M1: {bias_nT: [850.0, -1200.0, 400.0], misalignment_deg: [0.3, -0.2, 0.4]}
+    M2: {bias_nT: [2300.0, 600.0, -1800.0], misalignment_deg: [-0.5, 0.2, 0.1], disturbed: true, disturbance_nT: 4000.0, disturbance_period_s: 10800.0}
+    M3: {bias_nT: [-450.0, 300.0, 1500.0], misalignment_deg: [0.1, 0.15, -0.2]}
+    M4: {bias_nT: [-300.0, -700.0, 900.0], misalignment_deg: [0.12, 0.14, -0.19]}

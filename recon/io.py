@@ -1,0 +1,227 @@
+"""Telemetry input and product output (netCDF4 via xarray, CF conventions).
+
+Readers validate everything the conventions promise and raise :class:`TelemetryError` naming
+the variable and the problem; nothing is silently dropped. Writers add CF attributes and
+provenance (input file SHA-256, parameter file content, package version, git commit, creation
+time) and write atomically: a temporary file in the same directory, then ``os.replace``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from . import __version__
+from .orbit import tle_checksum_ok
+
+MAG_UNITS = {"nT": 1.0, "nanotesla": 1.0, "uT": 1e3, "µT": 1e3, "μT": 1e3, "microtesla": 1e3, "mT": 1e6,
+             "T": 1e9, "tesla": 1e9, "G": 1e5, "gauss": 1e5, "mG": 1e2}
+RATE_UNITS = {"rad s-1": 1.0, "rad/s": 1.0, "rad s^-1": 1.0, "deg s-1": np.pi / 180, "deg/s": np.pi / 180,
+              "degree s-1": np.pi / 180, "degrees/s": np.pi / 180, "mrad s-1": 1e-3}
+POS_UNITS = {"m": 1.0, "km": 1e3}
+VEL_UNITS = {"m s-1": 1.0, "m/s": 1.0, "km s-1": 1e3, "km/s": 1e3}
+
+
+class TelemetryError(ValueError):
+    """Bad telemetry input: the message names the variable and the problem."""
+
+
+def _scale(da: xr.DataArray, table: dict, name: str, canonical: str) -> xr.DataArray:
+    unit = da.attrs.get("units")
+    if unit is None:
+        raise TelemetryError(f"variable '{name}' has no 'units' attribute (expected e.g. '{canonical}')")
+    if unit not in table:
+        raise TelemetryError(f"variable '{name}' has units '{unit}', which cannot be converted to {canonical}")
+    out = da.astype(float) * table[unit]
+    out.attrs = {**da.attrs, "units": canonical}
+    return out
+
+
+def _check_times(ds, name):
+    if name not in ds.coords and name not in ds:
+        raise TelemetryError(f"time variable '{name}' is missing")
+    t = ds[name].values
+    if not np.issubdtype(t.dtype, np.datetime64):
+        raise TelemetryError(f"'{name}' is not a CF-encoded time (units 'seconds since …')")
+    if len(t) == 0:
+        raise TelemetryError(f"'{name}' is empty: no samples")
+    if np.any(np.isnat(t)):
+        raise TelemetryError(f"'{name}' contains missing times")
+    d = np.diff(t)
+    if np.any(d <= np.timedelta64(0, "ns")):
+        k = int(np.argmax(d <= np.timedelta64(0, "ns")))
+        kind = "duplicate" if d[k] == np.timedelta64(0, "ns") else "decreasing"
+        raise TelemetryError(f"'{name}' must be strictly increasing: {kind} time at index {k + 1} ({t[k + 1]})")
+
+
+def _check_values(da, name):
+    v = da.values
+    if np.any(np.isinf(v)):
+        raise TelemetryError(f"'{name}' contains infinite values (use NaN for missing samples)")
+
+
+def validate_telemetry(ds: xr.Dataset, params: dict | None = None) -> xr.Dataset:
+    """Validated copy of a telemetry dataset in canonical units (nT, rad/s, m, m/s)."""
+    if "mag" not in ds:
+        raise TelemetryError("variable 'mag' (time_mag, sensor, axis) is missing")
+    mag = ds["mag"]
+    if mag.dims != ("time_mag", "sensor", "axis"):
+        raise TelemetryError(f"'mag' must have dims (time_mag, sensor, axis), has {mag.dims}")
+    _check_times(ds, "time_mag")
+    if ds.sizes["axis"] != 3:
+        raise TelemetryError(f"dimension 'axis' must have length 3, has {ds.sizes['axis']}")
+    out = ds.copy()
+    out["mag"] = _scale(mag, MAG_UNITS, "mag", "nT")
+    _check_values(out["mag"], "mag")
+    if bool(np.all(np.isnan(out["mag"].values))):
+        raise TelemetryError("'mag' holds no valid sample (all NaN)")
+    sensors = [str(s) for s in ds["sensor"].values]
+    if params is not None:
+        known = set((params.get("magnetometers") or {}).keys())
+        unknown = [s for s in sensors if s not in known]
+        if unknown:
+            raise TelemetryError(f"sensor ids {unknown} in 'sensor' are not in the parameter file's magnetometers {sorted(known)}")
+    if "gyro" in ds:
+        if ds["gyro"].dims != ("time_gyro", "axis"):
+            raise TelemetryError(f"'gyro' must have dims (time_gyro, axis), has {ds['gyro'].dims}")
+        _check_times(ds, "time_gyro")
+        out["gyro"] = _scale(ds["gyro"], RATE_UNITS, "gyro", "rad s-1")
+        _check_values(out["gyro"], "gyro")
+    has_tle = "tle_line1" in ds.attrs and "tle_line2" in ds.attrs
+    if has_tle:
+        for i in (1, 2):
+            if not tle_checksum_ok(str(ds.attrs[f"tle_line{i}"])):
+                raise TelemetryError(f"global attribute 'tle_line{i}' fails the TLE checksum")
+    if "position" in ds:
+        _check_times(ds, "time_orbit")
+        out["position"] = _scale(ds["position"], POS_UNITS, "position", "m")
+        if "velocity" not in ds:
+            raise TelemetryError("'position' is given without 'velocity'")
+        out["velocity"] = _scale(ds["velocity"], VEL_UNITS, "velocity", "m s-1")
+        for n in ("position", "velocity"):
+            if not np.all(np.isfinite(out[n].values)):
+                raise TelemetryError(f"'{n}' must be finite everywhere")
+        to, tm = ds["time_orbit"].values, ds["time_mag"].values
+        if to[0] > tm[0] or to[-1] < tm[-1]:
+            raise TelemetryError(f"the orbit ('time_orbit' {to[0]} … {to[-1]}) does not cover the data span {tm[0]} … {tm[-1]}")
+    elif not has_tle:
+        raise TelemetryError("no orbit: give global attributes tle_line1/tle_line2 or variables time_orbit/position/velocity")
+    return out
+
+
+def read_telemetry(path, params: dict | None = None) -> xr.Dataset:
+    """Open, validate and load a telemetry file (see :func:`validate_telemetry`)."""
+    path = Path(path)
+    if not path.exists():
+        raise TelemetryError(f"telemetry file {path} does not exist")
+    try:
+        with xr.open_dataset(path) as ds:
+            ds = ds.load()
+    except (OSError, ValueError) as exc:
+        raise TelemetryError(f"cannot read {path} as netCDF: {exc}") from exc
+    if not ds.data_vars:
+        raise TelemetryError(f"{path} is empty (no variables)")
+    out = validate_telemetry(ds, params)
+    out.attrs["input_file"] = str(path)
+    out.attrs["input_sha256"] = sha256(path)
+    return out
+
+
+def read_csv_telemetry(path, *, mag_units="nT", satellite="unknown", tle=None) -> xr.Dataset:
+    """Import magnetometer telemetry from CSV.
+
+    Columns: ``time`` (ISO 8601 UTC), ``sensor`` (id), ``x``, ``y``, ``z`` (field in the
+    sensor's frame, in ``mag_units``); one row per sensor sample. Samples of different sensors
+    at the same time share a ``time_mag`` entry; missing ones become NaN.
+    """
+    import pandas as pd
+
+    df = pd.read_csv(path)
+    missing = {"time", "sensor", "x", "y", "z"} - set(df.columns)
+    if missing:
+        raise TelemetryError(f"CSV {path} lacks columns {sorted(missing)}")
+    df["time"] = pd.to_datetime(df["time"], utc=True).dt.tz_localize(None)
+    if df.duplicated(["time", "sensor"]).any():
+        raise TelemetryError(f"CSV {path} has duplicate (time, sensor) rows")
+    times = np.sort(df["time"].unique())
+    sensors = sorted(df["sensor"].astype(str).unique())
+    mag = np.full((len(times), len(sensors), 3), np.nan)
+    ti = np.searchsorted(times, df["time"].values)
+    si = np.searchsorted(sensors, df["sensor"].astype(str).values)
+    mag[ti, si] = df[["x", "y", "z"]].to_numpy(float)
+    ds = xr.Dataset({"mag": (("time_mag", "sensor", "axis"), mag, {"units": mag_units})},
+                    coords={"time_mag": times, "sensor": sensors, "axis": ["x", "y", "z"]},
+                    attrs={"satellite": satellite, "source": "flight"})
+    if tle:
+        ds.attrs["tle_line1"], ds.attrs["tle_line2"] = tle
+    return validate_telemetry(ds)
+
+
+def sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                              cwd=Path(__file__).parent).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def write_atomic(ds: xr.Dataset, path, encoding=None) -> Path:
+    """Write netCDF4 to a temporary file beside ``path``, then rename over it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.stem}-", suffix=".nc", dir=path.parent)
+    os.close(fd)
+    try:
+        ds.to_netcdf(tmp, engine="netcdf4", encoding=encoding or {})
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def compression(ds: xr.Dataset, float32: tuple = ()) -> dict:
+    enc = {}
+    for name, var in ds.data_vars.items():
+        if var.dtype.kind == "f":
+            enc[name] = {"zlib": True, "complevel": 4, "shuffle": True}
+            if name in float32:
+                enc[name]["dtype"] = "float32"
+    for name in ds.coords:
+        if np.issubdtype(ds[name].dtype, np.datetime64):
+            enc[name] = {"units": "seconds since 1970-01-01 00:00:00", "calendar": "proleptic_gregorian", "dtype": "float64"}
+    return enc
+
+
+def write_product(ds: xr.Dataset, out_dir, method: str, *, params_path=None, input_path=None) -> Path:
+    """Write ``<out_dir>/<method>.nc`` with provenance attributes, atomically."""
+    ds = ds.copy()
+    ds.attrs.update({
+        "method": method,
+        "Conventions": "CF-1.8",
+        "recon_version": __version__,
+        "git_commit": git_commit(),
+        "created": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+    })
+    if params_path is not None:
+        ds.attrs["params_file"] = str(params_path)
+        ds.attrs["params"] = Path(params_path).read_text()
+    if input_path is not None:
+        ds.attrs["input_file"] = str(input_path)
+        ds.attrs["input_sha256"] = sha256(input_path)
+    return write_atomic(ds, Path(out_dir) / f"{method}.nc", compression(ds))
