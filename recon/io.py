@@ -204,7 +204,7 @@ def compression(ds: xr.Dataset, float32: tuple = ()) -> dict:
                 enc[name]["dtype"] = "float32"
     for name in ds.coords:
         if np.issubdtype(ds[name].dtype, np.datetime64):
-            enc[name] = {"units": "seconds since 1970-01-01 00:00:00", "calendar": "proleptic_gregorian", "dtype": "float64"}
+            enc[name] = {"units": "microseconds since 1970-01-01 00:00:00", "calendar": "proleptic_gregorian", "dtype": "int64"}
     return enc
 
 

@@ -104,8 +104,9 @@ def to_rotation_vector(q):
 
 def angle_between(p, q):
     """Rotation angle [rad] between two orientations (0…π)."""
-    d = np.abs(np.sum(_as(p) * _as(q), axis=-1))
-    return 2.0 * np.arccos(np.clip(d, -1.0, 1.0))
+    # atan2 of the relative quaternion stays accurate for tiny angles, where arccos does not
+    r = multiply(conjugate(_as(p)), _as(q))
+    return 2.0 * np.arctan2(np.linalg.norm(r[..., 1:], axis=-1), np.abs(r[..., 0]))
 
 
 def standardize(q):

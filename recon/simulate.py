@@ -58,7 +58,7 @@ def _sample_times(rng, duration_s, step, gaps):
     n_gaps = rng.poisson(gaps["per_day"] * duration_s / 86400.0)
     for start in rng.uniform(0, duration_s, n_gaps):
         keep &= ~((t >= start) & (t < start + rng.uniform(*gaps["length_s"])))
-    return t[keep]
+    return np.round(t[keep], 3)  # telemetry time stamps to the millisecond
 
 
 def _switching_offset(rng, t, amp_nT, period_s):

@@ -1,0 +1,130 @@
+"""Simulator (truth ↔ measurement model, determinism, realism) and telemetry/product I/O."""
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from recon import io, simulate
+from recon import quaternion as quat
+
+PARAMS = "params/foton_m3.yaml"
+
+
+@pytest.fixture(scope="module")
+def short_flight():
+    return simulate.simulate(PARAMS, duration_s=7200.0)
+
+
+def test_noiseless_measurements_equal_rotated_model_field():
+    tel, truth_ds, truth = simulate.simulate(PARAMS, duration_s=3600.0, noiseless=True)
+    t = (tel.time_mag.values - tel.time_mag.values[0]) / np.timedelta64(1, "s")
+    t = t + (tel.time_mag.values[0] - truth.epoch) / np.timedelta64(1, "s")
+    b_body = truth.field_body(t)
+    worst = 0.0
+    for k in range(tel.sizes["sensor"]):
+        mount = truth_ds.mount_true.values[k]
+        expect = b_body @ mount
+        worst = max(worst, np.abs(tel.mag.values[:, k] - expect).max())
+    assert worst <= 1e-6, worst
+    # the truth file's quaternions are the integrated ones on its grid
+    tt = (truth_ds.time.values - truth.epoch) / np.timedelta64(1, "s")
+    q, _ = truth.attitude.state(tt)
+    assert np.max(quat.angle_between(q, truth_ds.quaternion.values)) < 1e-9
+
+
+def test_same_seed_same_arrays(short_flight):
+    tel2, truth2, _ = simulate.simulate(PARAMS, duration_s=7200.0)
+    tel, truth, _ = short_flight
+    assert np.array_equal(tel.mag.values, tel2.mag.values, equal_nan=True)
+    assert np.array_equal(tel.gyro.values, tel2.gyro.values)
+    assert np.array_equal(truth.quaternion.values, truth2.quaternion.values)
+    tel3, _, _ = simulate.simulate(PARAMS, duration_s=7200.0, seed=1)
+    assert not np.array_equal(tel.mag.values, tel3.mag.values, equal_nan=True)
+
+
+def test_sensor_realism(short_flight):
+    tel, truth, _ = short_flight
+    dt = np.diff(tel.time_mag.values) / np.timedelta64(1, "s")
+    assert dt.min() >= 5.0 - 1e-6 and np.median(dt) < 10.0
+    assert np.isnan(tel.mag.values).any()  # dropouts
+    assert tel.attrs["source"] == "simulated"
+    q = tel.mag.values[np.isfinite(tel.mag.values)]
+    assert np.allclose(np.round(q / 16.0) * 16.0, q)  # quantised
+
+
+def test_round_trip_telemetry(tmp_path, short_flight):
+    tel, truth, _ = short_flight
+    io.write_atomic(tel, tmp_path / "telemetry.nc", io.compression(tel, float32=("mag",)))
+    back = io.read_telemetry(tmp_path / "telemetry.nc")
+    assert np.allclose(back.mag.values, tel.mag.values, equal_nan=True)
+    assert np.array_equal(back.time_mag.values, tel.time_mag.values)
+    assert len(back.attrs["input_sha256"]) == 64
+    assert not list(tmp_path.glob(".tmp*"))
+
+
+def test_product_provenance(tmp_path, short_flight):
+    tel, truth, _ = short_flight
+    src = tmp_path / "in.nc"
+    io.write_atomic(tel, src)
+    p = io.write_product(truth[["quaternion", "omega"]], tmp_path, "lsq_dynamic", params_path=PARAMS, input_path=src)
+    with xr.open_dataset(p) as ds:
+        assert ds.attrs["method"] == "lsq_dynamic" and ds.attrs["input_sha256"] == io.sha256(src)
+        assert "inertia_kgm2" in ds.attrs["params"] and ds.attrs["recon_version"]
+
+
+def _strip_global(ds):
+    ds = ds.copy()
+    ds.attrs = {}
+    return ds
+
+
+def _base(short_flight):
+    return short_flight[0].copy(deep=True)
+
+
+@pytest.mark.parametrize("mutate,match", [
+    (lambda ds: ds.assign_coords(time_mag=ds.time_mag.values[::-1]), "strictly increasing"),
+    (lambda ds: ds.assign_coords(time_mag=np.concatenate([ds.time_mag.values[:1], ds.time_mag.values[:-1]])), "duplicate"),
+    (lambda ds: ds.assign(mag=ds.mag.assign_attrs(units="furlongs")), "cannot be converted"),
+    (lambda ds: ds.assign(mag=ds.mag.drop_attrs()), "no 'units'"),
+    (lambda ds: ds.assign(mag=ds.mag.where(False, np.inf)), "infinite"),
+    (lambda ds: ds.assign(mag=ds.mag.where(False)), "no valid sample"),
+    (lambda ds: ds.drop_vars("mag"), "'mag'"),
+    (lambda ds: ds.assign(mag=ds.mag.transpose("sensor", "time_mag", "axis")), "dims"),
+    (lambda ds: ds.isel(time_orbit=slice(10, None)), "does not cover"),
+    (lambda ds: ds.drop_vars(["position", "velocity"]).assign_attrs(tle_line1="x" * 69), "checksum"),
+    (lambda ds: _strip_global(ds.drop_vars(["position", "velocity"])), "no orbit"),
+    (lambda ds: ds.assign(gyro=ds.gyro.assign_attrs(units="rpm")), "'gyro'"),
+])
+def test_bad_telemetry_is_rejected_clearly(short_flight, mutate, match):
+    with pytest.raises(io.TelemetryError, match=match):
+        io.validate_telemetry(mutate(_base(short_flight)))
+
+
+def test_units_are_converted(short_flight):
+    ds = _base(short_flight)
+    ut = ds.assign(mag=(ds.mag / 1e3).assign_attrs(units="µT"), gyro=np.rad2deg(ds.gyro).assign_attrs(units="deg/s"))
+    out = io.validate_telemetry(ut)
+    assert np.allclose(out.mag.values, ds.mag.values, equal_nan=True) and np.allclose(out.gyro.values, ds.gyro.values)
+    assert out.mag.attrs["units"] == "nT"
+
+
+def test_unknown_sensor_and_missing_file(tmp_path, short_flight):
+    with pytest.raises(io.TelemetryError, match="not in the parameter file"):
+        io.validate_telemetry(_base(short_flight), {"magnetometers": {"M1": {}}})
+    with pytest.raises(io.TelemetryError, match="does not exist"):
+        io.read_telemetry(tmp_path / "nope.nc")
+    (tmp_path / "empty.nc").write_bytes(b"")
+    with pytest.raises(io.TelemetryError):
+        io.read_telemetry(tmp_path / "empty.nc")
+
+
+def test_csv_import(tmp_path):
+    (tmp_path / "m.csv").write_text("time,sensor,x,y,z\n2007-09-14T11:00:00Z,M1,1.0,2.0,3.0\n2007-09-14T11:00:05Z,M1,1.1,2.1,3.1\n"
+                                    "2007-09-14T11:00:05Z,M2,4,5,6\n")
+    from tests.conftest import EPOCH  # noqa: F401
+
+    tle = ("1 32058U 07040A   07257.45833333  .00040000  00000-0  45000-3 0  9998",
+           "2 32058  62.9400 125.0000 0015500  60.0000 300.0000 16.02000000    19")
+    ds = io.read_csv_telemetry(tmp_path / "m.csv", mag_units="uT", tle=tle)
+    assert ds.mag.shape == (2, 2, 3) and np.isnan(ds.mag.values[0, 1]).all() and ds.mag.values[1, 1, 0] == 4000.0
