@@ -32,3 +32,26 @@ def test_00_models(tmp_path):
     _run("00_models.ipynb", tmp_path, duration_s=3000.0)
     assert (tmp_path / "figures" / "00_free_rotation.png").exists()
     assert (tmp_path / "figures" / "00_igrf_along_orbit.pdf").exists()
+
+
+@pytest.fixture(scope="module")
+def short_telemetry(tmp_path_factory):
+    from recon import simulate
+
+    d = tmp_path_factory.mktemp("flight")
+    simulate.write_flight(ROOT / "params" / "foton_m3.yaml", d, duration_s=4 * 3600.0)
+    return d / "telemetry.nc"
+
+
+def test_01_data(tmp_path, short_telemetry):
+    _run("01_data.ipynb", tmp_path, telemetry=short_telemetry)
+    assert (tmp_path / "figures" / "01_truth_motion.png").exists()
+
+
+def test_ch3_magnetometers(tmp_path, short_telemetry):
+    _run("ch3_magnetometers.ipynb", tmp_path, telemetry=short_telemetry)
+    import xarray as xr
+
+    with xr.open_dataset(tmp_path / "magnetometer_pair.nc") as ds:
+        assert ds.attrs["method"] == "magnetometer_pair" and ds.sizes["pair"] == 6
+    assert (tmp_path / "figures" / "ch3_fig6_pair.pdf").exists()

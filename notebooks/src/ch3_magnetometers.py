@@ -1,0 +1,66 @@
+# %% [markdown]
+# # Chapter 3 — Consistency of two magnetometers, for all pairs, and sensor screening
+# h(n) = Δ + B H(n): B ∈ SO(3) from sensor 2's frame to sensor 1's and the bias difference Δ by
+# least squares (SVD of the centred 3×3 cross matrix). Reproduces Fig. 6: three intervals
+# (start, middle, end of the flight), sensor 1 and sensor 2 mapped into sensor 1's frame.
+# %% parameters
+telemetry = "data/foton_m3/telemetry.nc"
+params = "params/foton_m3.yaml"
+out_dir = "reports"
+start = None
+duration_s = None
+window_s = 10800.0
+pair = "M3-M4"
+# %%
+import numpy as np
+import matplotlib.pyplot as plt
+import pandas as pd
+import yaml
+from recon import io, magnetometers as mm, plots
+from recon.paths import resolve
+
+plots.use_style()
+cfg = yaml.safe_load(resolve(params).read_text())
+tel = io.read_telemetry(resolve(telemetry), cfg)
+t0 = np.datetime64(start) if start else tel.time_mag.values[0]
+t1 = t0 + np.timedelta64(int(duration_s * 1e9), "ns") if duration_s else tel.time_mag.values[-1]
+tel = tel.sel(time_mag=slice(t0, t1))
+window_s = min(float(window_s), float((tel.time_mag.values[-1] - tel.time_mag.values[0]) / np.timedelta64(1, "s")) / 3)
+prod = mm.analyse_all_pairs(tel, cfg, window_s=window_s)
+io.write_product(prod, resolve(out_dir), "magnetometer_pair", params_path=resolve(params), input_path=resolve(telemetry))
+# %%
+table = pd.DataFrame({
+    "RMS, worst interval [nT]": prod.residual_rms_interval.max("interval").values.round(0),
+    "RMS whole [nT]": prod.residual_rms.values.round(0),
+    "angle of B from nominal [deg]": [
+        mm.rotation_angle_deg(prod.rotation.sel(pair=p).values,
+                              np.array(cfg["magnetometers"][p.split("-")[0]]["sensor_to_body"]).T @ np.array(cfg["magnetometers"][p.split("-")[1]]["sensor_to_body"]))
+        if np.isfinite(prod.rotation.sel(pair=p).values).all() else np.nan for p in prod.pair.values],
+    "|Δ| [nT]": np.linalg.norm(prod.bias_difference.values, axis=1).round(0),
+}, index=prod.pair.values)
+print(table.to_string())
+print()
+for s, f, why in zip(prod.sensor.values, prod.sensor_flag.values, prod.screening_reason.values):
+    print(f"{s}: {'DO NOT USE' if f else 'use'} — {why}")
+print("recommended:", prod.attrs["recommended_sensors"])
+# %%
+a, b = pair.split("-")
+ia, ib = list(tel.sensor.values).index(a), list(tel.sensor.values).index(b)
+tsec = (tel.time_mag.values - tel.time_mag.values[0]) / np.timedelta64(1, "s")
+fig, ax = plt.subplots(3, 3, figsize=(plots.PAGE_IN, 5.0), sharey="row")
+for j in range(prod.sizes["interval"]):
+    lo = (prod.interval_start.values[j] - tel.time_mag.values[0]) / np.timedelta64(1, "s")
+    hi = (prod.interval_end.values[j] - tel.time_mag.values[0]) / np.timedelta64(1, "s")
+    m = (tsec >= lo) & (tsec <= hi)
+    B = prod.rotation_interval.sel(pair=pair).values[j]
+    D = prod.bias_difference_interval.sel(pair=pair).values[j]
+    mapped = D + tel.mag.values[m, ib] @ B.T
+    th = (tsec[m] - tsec[m][0]) / 3600
+    for i, c in enumerate("xyz"):
+        ax[i, j].plot(th, tel.mag.values[m, ia, i] / 1e3, "k-", lw=0.6, label=f"{a}")
+        ax[i, j].plot(th, mapped[:, i] / 1e3, "r--", lw=0.6, label=f"{b} mapped by (4)")
+        ax[i, 0].set_ylabel(f"$h_{c}$ [µT]")
+    ax[0, j].set_title(f"{str(prod.interval_start.values[j])[:16]} UTC\nRMS {prod.residual_rms_interval.sel(pair=pair).values[j]:.0f} nT")
+    ax[2, j].set_xlabel("hours")
+ax[0, 0].legend(fontsize=6)
+plots.save(fig, out_dir, "ch3_fig6_pair")
