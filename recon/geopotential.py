@@ -48,12 +48,12 @@ def egm2008(degree: int = 16) -> GravityField:
 
 
 @numba.njit(cache=True)
-def _accel(r, c, s, gm, radius, nmax):
+def _vw(r, radius, n1):
+    """V/W recursion (Montenbruck & Gill eq. 3.29-3.31) up to degree n1 − 1."""
     x, y, z = r[0], r[1], r[2]
     r2 = x * x + y * y + z * z
     rho = radius * radius / r2
     x0, y0, z0 = x * radius / r2, y * radius / r2, z * radius / r2
-    n1 = nmax + 2
     v = np.zeros((n1, n1))
     w = np.zeros((n1, n1))
     v[0, 0] = radius / sqrt(r2)
@@ -67,6 +67,12 @@ def _accel(r, c, s, gm, radius, nmax):
         for n in range(m + 2, n1):
             v[n, m] = ((2 * n - 1) * z0 * v[n - 1, m] - (n + m - 1) * rho * v[n - 2, m]) / (n - m)
             w[n, m] = ((2 * n - 1) * z0 * w[n - 1, m] - (n + m - 1) * rho * w[n - 2, m]) / (n - m)
+    return v, w
+
+
+@numba.njit(cache=True)
+def _accel(r, c, s, gm, radius, nmax):
+    v, w = _vw(r, radius, nmax + 2)
     ax = ay = az = 0.0
     for m in range(nmax + 1):
         for n in range(m, nmax + 1):
@@ -88,24 +94,8 @@ def _accel(r, c, s, gm, radius, nmax):
 
 @numba.njit(cache=True)
 def _potential(r, c, s, gm, radius, nmax):
-    x, y, z = r[0], r[1], r[2]
-    r2 = x * x + y * y + z * z
-    rho = radius * radius / r2
-    x0, y0, z0 = x * radius / r2, y * radius / r2, z * radius / r2
     n1 = nmax + 1
-    v = np.zeros((n1, n1))
-    w = np.zeros((n1, n1))
-    v[0, 0] = radius / sqrt(r2)
-    for m in range(n1):
-        if m > 0:
-            v[m, m] = (2 * m - 1) * (x0 * v[m - 1, m - 1] - y0 * w[m - 1, m - 1])
-            w[m, m] = (2 * m - 1) * (x0 * w[m - 1, m - 1] + y0 * v[m - 1, m - 1])
-        if m + 1 < n1:
-            v[m + 1, m] = (2 * m + 1) * z0 * v[m, m]
-            w[m + 1, m] = (2 * m + 1) * z0 * w[m, m]
-        for n in range(m + 2, n1):
-            v[n, m] = ((2 * n - 1) * z0 * v[n - 1, m] - (n + m - 1) * rho * v[n - 2, m]) / (n - m)
-            w[n, m] = ((2 * n - 1) * z0 * w[n - 1, m] - (n + m - 1) * rho * w[n - 2, m]) / (n - m)
+    v, w = _vw(r, radius, n1)
     u = 0.0
     for n in range(n1):
         for m in range(n + 1):
