@@ -227,13 +227,9 @@ def analyse_all_pairs(tel, cfg: dict, *, window_s=None, sliding=False, magnitude
         bmag = np.linalg.norm(igrf_greenwich(r, tel["time_mag"].values), axis=1)
         mag_rms = {}
         for s, name in enumerate(sensors):
-            vals = []
-            for lo, hi in bounds:
-                mm = (t >= lo) & (t <= hi)
-                bb, rr, _ = attitude_independent_bias(mag[mm, s], bmag[mm])
-                vals.append(rr)
-                mag_bias[s] = bb
-            mag_rms[name] = float(np.nanmax(vals))
+            fits = [attitude_independent_bias(mag[m, s], bmag[m]) for m in ((t >= lo) & (t <= hi) for lo, hi in bounds)]
+            mag_bias[s] = np.median([f[0] for f in fits], axis=0)
+            mag_rms[name] = float(np.nanmax([f[1] for f in fits]))
     pair_ids = [(sensors[a], sensors[b]) for a, b in pairs]
     # screening on the worst interval of each pair: a sensor whose offset switches on in any
     # interval is not to be trusted (spikes are already rejected inside each fit)
@@ -255,7 +251,7 @@ def analyse_all_pairs(tel, cfg: dict, *, window_s=None, sliding=False, magnitude
          "sensor_flag": ("sensor", np.array([flags[s] for s in sensors], dtype=np.int8), {"long_name": "1 = do not use"}),
          "screening_reason": ("sensor", np.array([reasons[s] for s in sensors])),
          "magnitude_residual_rms": ("sensor", np.array([np.nan if mag_rms is None else mag_rms[s] for s in sensors]), {"units": "nT"}),
-         "magnitude_fit_bias": (("sensor", "axis"), mag_bias, {"units": "nT"})},
+         "magnitude_fit_bias": (("sensor", "axis"), mag_bias, {"units": "nT", "long_name": "median over intervals of the attitude-independent bias fit"})},
         coords={"pair": names, "sensor": sensors, "axis": ["x", "y", "z"], "interval": np.arange(n_i)},
         attrs={"recommended_sensors": " ".join(s for s in sensors if not flags[s])})
     return ds
