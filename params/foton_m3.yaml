@@ -35,7 +35,10 @@ gyrostatic:
   estimate: [true, true, true]
 dipole:
   m_Am2: [0.0, 0.0, 0.0]               # initial guess
-  estimate: [false, false, false]      # the refinement of the later papers; switch on to estimate
+  estimate: [true, true, true]         # the refined model of the later papers (better joints)
+constant_torque:
+  M0_Nm: [0.0, 0.0, 0.0]               # body-fixed torque (KIAM 2007-32 refined model), initial guess
+  estimate: [true, false, false]       # the transverse components average out over a spinning interval
 atmosphere:
   model: GOST R 25645.166-2004
   indices: null                        # null: historical F10.7/Kp of the dates; or {f107: 68, f81: 70, kp: 1}
@@ -73,8 +76,11 @@ simulation:                            # truth of the embedded simulated flight 
   dropout_fraction: 3.0e-3
   gaps: {per_day: 3.0, length_s: [300.0, 1800.0]}
   gyro: {mode: continuous, step_s: 12.0, bias_rad_s: [2.0e-5, -1.5e-5, 1.0e-5]}
-  sensors:                             # truth of each magnetometer # assumed
-    M1: {bias_nT: [850.0, -1200.0, 400.0], misalignment_deg: [0.3, -0.2, 0.4]}
-    M2: {bias_nT: [2300.0, 600.0, -1800.0], misalignment_deg: [-0.5, 0.2, 0.1], disturbed: true, disturbance_nT: 4000.0, disturbance_period_s: 10800.0}
-    M3: {bias_nT: [-450.0, 300.0, 1500.0], misalignment_deg: [0.1, 0.15, -0.2]}
-    M4: {bias_nT: [-300.0, -700.0, 900.0], misalignment_deg: [0.12, 0.14, -0.19]}
+  # truth of each magnetometer # assumed. The misalignments are what remains of the mounting
+  # error after ground calibration (≤ 0.1°): the attitude of the principal axes can never be
+  # known better than the mounting of the sensors that define it.
+  sensors:
+    M1: {bias_nT: [850.0, -1200.0, 400.0], misalignment_deg: [0.05, -0.03, 0.06]}
+    M2: {bias_nT: [2300.0, 600.0, -1800.0], misalignment_deg: [-0.06, 0.03, 0.02], disturbed: true, disturbance_nT: 4000.0, disturbance_period_s: 10800.0}
+    M3: {bias_nT: [-450.0, 300.0, 1500.0], misalignment_deg: [0.03, 0.04, -0.05]}
+    M4: {bias_nT: [-300.0, -700.0, 900.0], misalignment_deg: [0.06, 0.01, -0.03]}

@@ -155,25 +155,31 @@ def simulate(params_path, duration_s=None, seed=None, *, noiseless=False):
 
     # --- rate sensor
     gcfg = sim.get("gyro", {"mode": "continuous", "step_s": 12.0})
+    mode = gcfg.get("mode", "continuous")
+    if mode not in ("continuous", "sessions", "none"):
+        raise ValueError(f"simulation.gyro.mode must be continuous, sessions or none, not {mode!r}")
     t_gyro = np.arange(0.0, duration_s, gcfg.get("step_s", 12.0))
-    if gcfg.get("mode") == "sessions":
-        length = gcfg.get("session_s", 4980.0)
-        t_gyro = t_gyro[(t_gyro % 86400.0) < length]
-    _, w_g = att.state(t_gyro)
-    m_g = np.asarray(cfg["gyro"]["sensor_to_body"], float)
-    gyro = w_g @ m_g
-    if not noiseless:
-        gyro = gyro + np.asarray(gcfg.get("bias_rad_s", [0, 0, 0]), float) + rng.normal(0.0, cfg["gyro"].get("noise_rad_s", 0.0), gyro.shape)
+    if mode == "sessions":  # one session a day (Foton M-2: 83 min, 12 s step)
+        t_gyro = t_gyro[((t_gyro - gcfg.get("session_start_s", 0.0)) % 86400.0) < gcfg.get("session_s", 4980.0)]
+    if mode != "none":
+        _, w_g = att.state(t_gyro)
+        m_g = np.asarray(cfg["gyro"]["sensor_to_body"], float)
+        gyro = w_g @ m_g
+        if not noiseless:
+            gyro = gyro + np.asarray(gcfg.get("bias_rad_s", [0, 0, 0]), float) + rng.normal(0.0, cfg["gyro"].get("noise_rad_s", 0.0), gyro.shape)
 
     t_orb = np.arange(0.0, duration_s + ORBIT_STEP_S, ORBIT_STEP_S)
     r_o, v_o = truth_orbit.state(t_orb)
+    variables = {"mag": (("time_mag", "sensor", "axis"), mag, {"units": "nT", "long_name": "raw magnetometer readings in each sensor's frame"}),
+                 "position": (("time_orbit", "axis"), r_o, {"units": "m", "long_name": "Greenwich position (orbit determination)"}),
+                 "velocity": (("time_orbit", "axis"), v_o, {"units": "m s-1"})}
+    coords = {"time_mag": at_seconds(t_mag, epoch), "sensor": sensors, "axis": ["x", "y", "z"], "time_orbit": at_seconds(t_orb, epoch)}
+    if mode != "none":
+        variables["gyro"] = (("time_gyro", "axis"), gyro, {"units": "rad s-1", "long_name": "rate-sensor readings in its frame"})
+        coords["time_gyro"] = at_seconds(t_gyro, epoch)
     tel = xr.Dataset(
-        {"mag": (("time_mag", "sensor", "axis"), mag, {"units": "nT", "long_name": "raw magnetometer readings in each sensor's frame"}),
-         "gyro": (("time_gyro", "axis"), gyro, {"units": "rad s-1", "long_name": "rate-sensor readings in its frame"}),
-         "position": (("time_orbit", "axis"), r_o, {"units": "m", "long_name": "Greenwich position (orbit determination)"}),
-         "velocity": (("time_orbit", "axis"), v_o, {"units": "m s-1"})},
-        coords={"time_mag": at_seconds(t_mag, epoch), "sensor": sensors, "axis": ["x", "y", "z"],
-                "time_gyro": at_seconds(t_gyro, epoch), "time_orbit": at_seconds(t_orb, epoch)},
+        variables,
+        coords=coords,
         attrs={"satellite": cfg["satellite"], "source": "simulated", "tle_line1": sim["tle"][0], "tle_line2": sim["tle"][1],
                "tle_note": "synthetic TLE built from the published elements at the flight start",
                "seed": seed, "history": f"recon.simulate from {params_path.name}, seed {seed}"})
