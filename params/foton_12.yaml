@@ -35,7 +35,7 @@ gyro:
 aerodynamics:
   ballistic_m2_kg: 0.0035              # assumed
   p_m3: [1.0, 0.0, 0.0]
-  estimate: [true, false, false]
+  estimate: [true, true, true]
 gyrostatic:
   k_kgm2_s: [0.0, 0.0, 0.0]
   estimate: [true, true, true]
@@ -44,7 +44,7 @@ dipole:
   estimate: [true, true, true]
 constant_torque:
   M0_Nm: [0.0, 0.0, 0.0]
-  estimate: [true, false, false]
+  estimate: [true, true, true]
 atmosphere:
   model: GOST R 25645.166-2004
   indices: null

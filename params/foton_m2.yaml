@@ -39,7 +39,7 @@ gyro:
 aerodynamics:
   ballistic_m2_kg: 0.0034              # assumed: C_D = 2.2, mean cross-section 10 m², m = 6425 kg
   p_m3: [1.0, 0.0, 0.0]                # initial guess of p = ½ C_D S c
-  estimate: [true, false, false]
+  estimate: [true, true, true]         # all three; the diagnostics in the product show when p2, p3 are not separable
 gyrostatic:
   k_kgm2_s: [0.0, 0.0, 0.0]
   estimate: [true, true, true]
@@ -48,7 +48,8 @@ dipole:
   estimate: [true, true, true]         # the refined model of the later papers
 constant_torque:
   M0_Nm: [0.0, 0.0, 0.0]               # body-fixed torque (KIAM 2007-32 refined model)
-  estimate: [true, false, false]       # the transverse components average out over a spinning interval
+  estimate: [true, true, true]         # observable while the rotation is slow; when the capsule spins fast about
+                                       # x1 the transverse part is degenerate with the gyrostatic k2, k3 (ω × k)
 atmosphere:
   model: GOST R 25645.166-2004
   indices: null

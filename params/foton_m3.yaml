@@ -29,7 +29,7 @@ gyro:
 aerodynamics:
   ballistic_m2_kg: 0.0034              # assumed: C_D = 2.2, mean cross-section 10 m², m = 6535 kg
   p_m3: [1.0, 0.0, 0.0]                # initial guess of p = ½ C_D S c (c = centre-of-pressure offset)
-  estimate: [true, false, false]       # only the offset along the long axis is observable in practice
+  estimate: [true, true, true]         # all three; the diagnostics in the product show when p2, p3 are not separable
 gyrostatic:
   k_kgm2_s: [0.0, 0.0, 0.0]            # initial guess
   estimate: [true, true, true]
@@ -38,7 +38,8 @@ dipole:
   estimate: [true, true, true]         # the refined model of the later papers (better joints)
 constant_torque:
   M0_Nm: [0.0, 0.0, 0.0]               # body-fixed torque (KIAM 2007-32 refined model), initial guess
-  estimate: [true, false, false]       # the transverse components average out over a spinning interval
+  estimate: [true, true, true]         # observable while the rotation is slow; when the capsule spins fast about
+                                       # x1 the transverse part is degenerate with the gyrostatic k2, k3 (ω × k)
 atmosphere:
   model: GOST R 25645.166-2004
   indices: null                        # null: historical F10.7/Kp of the dates; or {f107: 68, f81: 70, kp: 1}

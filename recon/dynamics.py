@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from .constants import GM_EARTH, OMEGA_EARTH
 
@@ -93,62 +94,112 @@ def rhs(t, y, theta, body: RigidBody, env, jacobian=False):
     """f(t, y; θ) and, with ``jacobian``, (∂f/∂y 7×7, ∂f/∂θ 7×12).
 
     ``env`` is a :class:`recon.environment.Environment` (or ``None`` when no torque needs it).
+    The arithmetic is compiled (:func:`_rhs_core`): it runs for every step of every fit.
     """
-    q, w = y[:4], y[4:7]
-    inertia = body.inertia_kgm2
     tq = body.torques
-    p, k, m = theta[0:3], theta[3:6], theta[6:9]
-    torque = np.array(theta[9:12], dtype=float) if tq.constant else np.zeros(3)
-    dm_dq = np.zeros((3, 4))
-    dm_dth = np.zeros((3, N_PARAM))
-    if env is not None and (tq.gravity_gradient or tq.aerodynamic or tq.magnetic):
+    needs_env = env is not None and (tq.gravity_gradient or tq.aerodynamic or tq.magnetic)
+    if needs_env:
         r_g, v_g, rho, b_g = env.at(t)
-        if tq.gravity_gradient:
-            rb = to_body(q, r_g)
-            rn = np.linalg.norm(r_g)
-            c = 3.0 * body.gm / rn**5
-            irb = inertia * rb
-            torque += c * np.cross(rb, irb)
-            if jacobian:
-                dm_dq += c * (skew(rb) @ np.diag(inertia) - skew(irb)) @ to_body_jacobian(q, r_g)
-        if tq.aerodynamic:
-            vb = to_body(q, v_g)
-            s = rho * np.linalg.norm(v_g)
-            torque += s * np.cross(vb, p)
-            if jacobian:
-                dm_dq += -s * skew(p) @ to_body_jacobian(q, v_g)
-                dm_dth[:, 0:3] = s * skew(vb)
-        if tq.magnetic:
-            b_t = b_g * 1e-9
-            bb = to_body(q, b_t)
-            torque += np.cross(m, bb)
-            if jacobian:
-                dm_dq += skew(m) @ to_body_jacobian(q, b_t)
-                dm_dth[:, 6:9] = -skew(bb)
-    h = inertia * w + (k if tq.gyrostatic else 0.0)
-    wdot = (torque - np.cross(w, h)) / inertia
-    w_e_body = to_body(q, _WE)
-    w_rel = w - w_e_body
-    norm_err = 1.0 - q @ q
-    qdot = 0.5 * xi(q) @ w_rel + NORM_GAIN * norm_err * q
-    f = np.concatenate([qdot, wdot])
+    else:
+        r_g = v_g = b_g = _ZERO3
+        rho = 0.0
+    f, a, b = _rhs_core(np.asarray(y[:7], float), np.asarray(theta, float), body.inertia_kgm2, np.asarray(r_g, float),
+                        np.asarray(v_g, float), float(rho), np.asarray(b_g, float), body.gm,
+                        needs_env and tq.gravity_gradient, needs_env and tq.aerodynamic, bool(tq.gyrostatic),
+                        needs_env and tq.magnetic, bool(tq.constant), bool(jacobian))
     if not jacobian:
         return f
+    return f, a, b
+
+
+_ZERO3 = np.zeros(3)
+
+
+@njit(cache=True)
+def _cross(a, b):
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+@njit(cache=True)
+def _skew(a):
+    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+
+
+@njit(cache=True)
+def _to_body(q, u):
+    qv = q[1:]
+    return (q[0] * q[0] - qv @ qv) * u + 2.0 * (qv @ u) * qv - 2.0 * q[0] * _cross(qv, u)
+
+
+@njit(cache=True)
+def _to_body_jacobian(q, u):
+    q0, qv = q[0], q[1:]
+    j = np.empty((3, 4))
+    j[:, 0] = 2.0 * q0 * u - 2.0 * _cross(qv, u)
+    j[:, 1:] = -2.0 * np.outer(u, qv) + 2.0 * (qv @ u) * np.eye(3) + 2.0 * np.outer(qv, u) + 2.0 * q0 * _skew(u)
+    return j
+
+
+@njit(cache=True)
+def _rhs_core(y, theta, inertia, r_g, v_g, rho, b_g, gm, gg, aero, gyro, mag, const, jacobian):
+    q, w = y[:4].copy(), y[4:7].copy()
+    p, k, m = theta[0:3].copy(), theta[3:6].copy(), theta[6:9].copy()
+    torque = theta[9:12].copy() if const else np.zeros(3)
+    dm_dq = np.zeros((3, 4))
+    dm_dth = np.zeros((3, 12))
+    if gg:
+        rb = _to_body(q, r_g)
+        rn = np.sqrt(r_g @ r_g)
+        c = 3.0 * gm / rn**5
+        irb = inertia * rb
+        torque += c * _cross(rb, irb)
+        if jacobian:
+            dm_dq += c * (_skew(rb) @ np.diag(inertia) - _skew(irb)) @ _to_body_jacobian(q, r_g)
+    if aero:
+        vb = _to_body(q, v_g)
+        s = rho * np.sqrt(v_g @ v_g)
+        torque += s * _cross(vb, p)
+        if jacobian:
+            dm_dq += -s * _skew(p) @ _to_body_jacobian(q, v_g)
+            dm_dth[:, 0:3] = s * _skew(vb)
+    if mag:
+        b_t = b_g * 1e-9
+        bb = _to_body(q, b_t)
+        torque += _cross(m, bb)
+        if jacobian:
+            dm_dq += _skew(m) @ _to_body_jacobian(q, b_t)
+            dm_dth[:, 6:9] = -_skew(bb)
+    h = inertia * w + (k if gyro else np.zeros(3))
+    wdot = (torque - _cross(w, h)) / inertia
+    we = np.array([0.0, 0.0, OMEGA_EARTH])
+    w_rel = w - _to_body(q, we)
+    norm_err = 1.0 - q @ q
+    x = np.array([[-q[1], -q[2], -q[3]], [q[0], -q[3], q[2]], [q[3], q[0], -q[1]], [-q[2], q[1], q[0]]])
+    qdot = 0.5 * x @ w_rel + NORM_GAIN * norm_err * q
+    f = np.concatenate((qdot, wdot))
     a = np.zeros((N_STATE, N_STATE))
     b = np.zeros((N_STATE, N_PARAM))
-    x = xi(q)
+    if not jacobian:
+        return f, a, b
     # q̇ = ½ Ξ(q) w_rel: Ξ is linear in q, so ∂(Ξ(q) w)/∂q = Ω(w)
-    om = np.array([[0, -w_rel[0], -w_rel[1], -w_rel[2]], [w_rel[0], 0, w_rel[2], -w_rel[1]],
-                   [w_rel[1], -w_rel[2], 0, w_rel[0]], [w_rel[2], w_rel[1], -w_rel[0], 0]])
-    a[0:4, 0:4] = 0.5 * om - 0.5 * x @ to_body_jacobian(q, _WE) + NORM_GAIN * (norm_err * np.eye(4) - 2.0 * np.outer(q, q))
+    wr = w_rel
+    om = np.array([[0.0, -wr[0], -wr[1], -wr[2]], [wr[0], 0.0, wr[2], -wr[1]],
+                   [wr[1], -wr[2], 0.0, wr[0]], [wr[2], wr[1], -wr[0], 0.0]])
+    a[0:4, 0:4] = 0.5 * om - 0.5 * x @ _to_body_jacobian(q, we) + NORM_GAIN * (norm_err * np.eye(4) - 2.0 * np.outer(q, q))
     a[0:4, 4:7] = 0.5 * x
-    a[4:7, 0:4] = dm_dq / inertia[:, None]
-    a[4:7, 4:7] = (-skew(w) @ np.diag(inertia) + skew(h)) / inertia[:, None]
-    if tq.constant:
+    for i in range(3):
+        a[4 + i, 0:4] = dm_dq[i] / inertia[i]
+    hx = _skew(h)
+    wx = _skew(w)
+    for i in range(3):
+        for j in range(3):
+            a[4 + i, 4 + j] = (-wx[i, j] * inertia[j] + hx[i, j]) / inertia[i]
+    if const:
         dm_dth[:, 9:12] = np.eye(3)
-    b[4:7, :] = dm_dth / inertia[:, None]
-    if tq.gyrostatic:
-        b[4:7, 3:6] = -skew(w) / inertia[:, None]
+    for i in range(3):
+        b[4 + i, :] = dm_dth[i] / inertia[i]
+        if gyro:
+            b[4 + i, 3:6] = -wx[i] / inertia[i]
     return f, a, b
 
 

@@ -37,6 +37,7 @@ class AttitudeSolution:
     with_sensitivity: bool
     nfev: int
     n_steps: int
+    columns: np.ndarray = None  # which of the 18 columns of S were integrated (None: all)
 
     def _eval(self, t):
         t = np.asarray(t, dtype=float)
@@ -51,11 +52,17 @@ class AttitudeSolution:
         return y[..., 0:4], y[..., 4:7]
 
     def sensitivity(self, t):
-        """∂(q, ω)/∂z at times t, shape (..., 7, 18)."""
+        """∂(q, ω)/∂z at times t, shape (..., 7, 18); columns not integrated are zero."""
         if not self.with_sensitivity:
             raise ValueError("this solution was integrated without variational equations")
         y = self._eval(t)
-        return y[..., 7:].reshape(y.shape[:-1] + (dynamics.N_STATE, N_Z))
+        cols = np.arange(N_Z) if self.columns is None else self.columns
+        s = y[..., 7:].reshape(y.shape[:-1] + (dynamics.N_STATE, len(cols)))
+        if len(cols) == N_Z:
+            return s
+        out = np.zeros(y.shape[:-1] + (dynamics.N_STATE, N_Z))
+        out[..., cols] = s
+        return out
 
 
 def initial_sensitivity(q_ref):
@@ -68,8 +75,11 @@ def initial_sensitivity(q_ref):
 
 def integrate_attitude(body: dynamics.RigidBody, env, t0, q0, w0, theta, t1, *, sensitivities=True,
                        rtol=1e-10, atol_q=1e-13, atol_w=1e-15, atol_s=1e-9, epoch=None,
-                       max_step=np.inf) -> AttitudeSolution:
+                       max_step=np.inf, columns=None) -> AttitudeSolution:
     """Integrate from (q0, ω0) at t0 to t1 (either direction); DOP853 with dense output.
+
+    ``columns`` (indices or a boolean mask over the 18 components of z) limits the variational
+    equations to the parameters being estimated; the others' sensitivities read as zero.
 
     Raises ``ValueError`` on non-finite input and ``RuntimeError`` if the integrator cannot
     finish the interval.
@@ -89,15 +99,19 @@ def integrate_attitude(body: dynamics.RigidBody, env, t0, q0, w0, theta, t1, *, 
     y0 = np.concatenate([q0, w0])
     n = dynamics.N_STATE
     atol = np.concatenate([np.full(4, atol_q), np.full(3, atol_w)])
+    cols = np.arange(N_Z) if columns is None else np.flatnonzero(np.isin(np.arange(N_Z), np.arange(N_Z)[columns]))
     if sensitivities:
-        y0 = np.concatenate([y0, initial_sensitivity(q0).ravel()])
-        atol = np.concatenate([atol, np.full(n * N_Z, atol_s)])
+        nc = len(cols)
+        th_cols = cols[cols >= 6] - 6  # θ columns carried, as indices into ∂f/∂θ
+        th_pos = np.flatnonzero(cols >= 6)
+        y0 = np.concatenate([y0, initial_sensitivity(q0)[:, cols].ravel()])
+        atol = np.concatenate([atol, np.full(n * nc, atol_s)])
 
         def fun(t, y):
             f, a, b = dynamics.rhs(t, y[:n], theta, body, env, jacobian=True)
-            s = y[n:].reshape(n, N_Z)
+            s = y[n:].reshape(n, nc)
             ds = a @ s
-            ds[:, 6:] += b
+            ds[:, th_pos] += b[:, th_cols]
             return np.concatenate([f, ds.ravel()])
     else:
 
@@ -109,4 +123,4 @@ def integrate_attitude(body: dynamics.RigidBody, env, t0, q0, w0, theta, t1, *, 
     if sol.status != 0:
         raise RuntimeError(f"attitude integration stopped at t = {sol.t[-1]:.1f} s (target {t1}): {sol.message}")
     return AttitudeSolution(epoch if epoch is not None else getattr(env, "epoch", None), float(t0), float(t1),
-                            sol.sol, sensitivities, sol.nfev, len(sol.t) - 1)
+                            sol.sol, sensitivities, sol.nfev, len(sol.t) - 1, None if columns is None else cols)

@@ -30,10 +30,13 @@ Search, needing no knowledge of the motion (:func:`first_guess`):
 3. *Levenberg–Marquardt, then Gauss–Newton* on the whole interval (:func:`refine`), with
    iterative k·σ rejection of outliers.
 
-Stopping rules (:func:`refine`): LM stops when a step changes Φ by less than ``lm_tol``
-relative (default 1e-6) or after ``lm_max_iter`` accepted steps; GN then iterates until every
-parameter change is below 1e-3 of its formal σ and Φ changes by less than 1e-9 relative
-(converged), or fails after ``gn_max_iter`` steps (status ``not_converged``).
+Stopping rules (:func:`refine`): the fit has converged as soon as the undamped Gauss–Newton
+step is below ``step_tol`` (1e-2) of the formal σ of every parameter, i.e. any further change
+is irrelevant against the uncertainty. LM (from λ = 1e-3, ×10 on a failed step, ÷10 on
+success) hands over to GN when a step gains less than ``lm_tol`` (1e-6) of Φ or after
+``lm_max_iter`` steps; GN fails after ``gn_max_iter`` steps (status ``not_converged``). When no
+damped step decreases Φ any more, the fit counts as converged if the GN step is below 0.1 σ
+(a minimum to within the integration noise) and as not converged otherwise.
 
 Along a chain of overlapping intervals (:func:`reconstruct`) each interval starts from the
 previous solution, evaluated at the new start (it lies inside the previous interval), and falls
@@ -263,6 +266,7 @@ class Settings:
     lm_max_iter: int = 30
     lm_tol: float = 1e-6
     gn_max_iter: int = 15
+    step_tol: float = 1e-2  # GN converged when every |Δz| ≤ step_tol × its formal σ
     max_rejection_rounds: int = 5
     max_condition: float = 1e12
     bad_fit_factor: float = 2.0  # weighted RMS above this × 1 means the model does not fit
@@ -278,7 +282,7 @@ class Settings:
 
 def _solve(model, env, meas, guess, t1, free, rtol, with_jac=True):
     sol = integrate_attitude(model.body, env, guess.t0, guess.q0, guess.w0, guess.theta, t1,
-                             sensitivities=with_jac, rtol=rtol)
+                             sensitivities=with_jac, rtol=rtol, columns=free)
     out = model_field(model, sol, env, meas.t_s, jacobian=with_jac)
     h, jac = out if with_jac else (out, None)
     r, jr, bias, res, valid = centred_residuals(model, meas, h, jac, free)
@@ -305,61 +309,54 @@ def refine(model: Model, env, meas: Measurements, guess: Guess, t1, free=None, s
         return Fit(guess.t0, t1, STATUS_FAILED, guess, message=str(exc))
     phi = r @ r
     lam = 1e-3 if lm else 0.0
-    it = 0
-    gn_steps = 0
     status = STATUS_NOT_CONVERGED
-    while it < settings.lm_max_iter + settings.gn_max_iter:
-        it += 1
+    it = gn_steps = 0
+    dof = max(len(r) - n_free, 1)
+    while True:
         jtj = jr.T @ jr
         g = jr.T @ r
+        try:
+            gn = -np.linalg.solve(jtj, g)
+            sig = np.sqrt(np.abs(np.diag(np.linalg.inv(jtj))) * phi / dof)
+        except np.linalg.LinAlgError:
+            gn, sig = np.full(n_free, np.inf), np.zeros(n_free)
+        # converged: the undamped step is negligible against the formal σ of every parameter
+        if np.all(np.abs(gn) <= settings.step_tol * sig):
+            status = STATUS_OK
+            break
+        if it >= settings.lm_max_iter + settings.gn_max_iter or (lam == 0.0 and gn_steps >= settings.gn_max_iter):
+            break
+        it += 1
         d = np.diag(jtj).copy()
         d[d <= 0] = 1.0
         accepted = False
         for _ in range(12):  # damping adjustments within one iteration
-            try:
-                step = -np.linalg.solve(jtj + lam * np.diag(d), g)
-            except np.linalg.LinAlgError:
-                lam = max(lam * 10, 1e-6)
-                continue
+            step = gn if lam == 0.0 else -np.linalg.solve(jtj + lam * np.diag(d), g)
             trial = guess.updated(_scatter(step, free))
             try:
                 out = _solve(model, env, meas, trial, t1, free, settings.rtol)
             except (RuntimeError, ValueError):
-                lam = max(lam * 10, 1e-6)
-                continue
-            phi_new = out[1] @ out[1]
-            if phi_new <= phi * (1 + 1e-12):
+                out = None
+            if out is not None and out[1] @ out[1] <= phi * (1 + 1e-12):
                 accepted = True
                 break
-            if lam == 0.0:  # a Gauss–Newton step that increases Φ: fall back to damping
-                lam = 1e-6
-            else:
-                lam *= 10.0
+            lam = 1e-4 if lam == 0.0 else lam * 10.0  # a GN step that fails falls back to damping
         if not accepted:
-            status = STATUS_NOT_CONVERGED
+            # no decrease possible: a minimum to within integration noise, if the step is small
+            if np.all(np.abs(gn) <= 0.1 * sig):
+                status = STATUS_OK
             break
+        phi_new = out[1] @ out[1]
         rel = (phi - phi_new) / max(phi, 1e-300)
         guess = trial
         sol, r, jr, bias, res, valid = out
         phi = phi_new
         if lam > 0.0:
-            lam = lam / 10.0
+            lam /= 10.0
             if rel < settings.lm_tol or it >= settings.lm_max_iter or lam < 1e-9:
                 lam = 0.0  # switch to Gauss–Newton
-            continue
-        gn_steps += 1
-        # converged when the step is negligible against its own formal σ
-        m = len(r)
-        s2 = phi / max(m - n_free, 1)
-        try:
-            cov_diag = np.diag(np.linalg.inv(jtj)) * s2
-        except np.linalg.LinAlgError:
-            cov_diag = np.full(n_free, np.inf)
-        if np.all(np.abs(step) <= 1e-3 * np.sqrt(np.abs(cov_diag))) and rel < 1e-9:
-            status = STATUS_OK
-            break
-        if gn_steps >= settings.gn_max_iter:
-            break
+        else:
+            gn_steps += 1
     return _finish(model, meas, guess, sol, t1, r, jr, bias, res, valid, free, phi, it, status)
 
 
