@@ -31,11 +31,12 @@ Search, needing no knowledge of the motion (:func:`first_guess`):
    iterative k·σ rejection of outliers.
 
 Stopping rules (:func:`refine`): the fit has converged as soon as the undamped Gauss–Newton
-step is below ``step_tol`` (1e-2) of the formal σ of every parameter, i.e. any further change
-is irrelevant against the uncertainty. LM (from λ = 1e-3, ×10 on a failed step, ÷10 on
+step δ is below ``step_tol`` (1e-2) in the metric of the formal covariance,
+√(δᵀ JᵀJ δ / σ²) ≤ 1e-2, i.e. any further change is irrelevant against the uncertainty even
+along well-determined combinations of correlated parameters. LM (from λ = 1e-3, ×10 on a failed step, ÷10 on
 success) hands over to GN when a step gains less than ``lm_tol`` (1e-6) of Φ or after
 ``lm_max_iter`` steps; GN fails after ``gn_max_iter`` steps (status ``not_converged``). When no
-damped step decreases Φ any more, the fit counts as converged if the GN step is below 0.1 σ
+damped step decreases Φ any more, the fit counts as converged if that size is below 0.1
 (a minimum to within the integration noise) and as not converged otherwise.
 
 Along a chain of overlapping intervals (:func:`reconstruct`) each interval starts from the
@@ -266,7 +267,7 @@ class Settings:
     lm_max_iter: int = 30
     lm_tol: float = 1e-6
     gn_max_iter: int = 15
-    step_tol: float = 1e-2  # GN converged when every |Δz| ≤ step_tol × its formal σ
+    step_tol: float = 1e-2  # GN converged when the step's Mahalanobis size (formal covariance) ≤ step_tol
     max_rejection_rounds: int = 5
     max_condition: float = 1e12
     bad_fit_factor: float = 2.0  # weighted RMS above this × 1 means the model does not fit
@@ -308,6 +309,11 @@ def refine(model: Model, env, meas: Measurements, guess: Guess, t1, free=None, s
     except (RuntimeError, ValueError) as exc:
         return Fit(guess.t0, t1, STATUS_FAILED, guess, message=str(exc))
     phi = r @ r
+    if _scaled_condition(jr.T @ jr) > settings.max_condition:
+        # degenerate before any step: iterating would only wander along the null space
+        fit = _finish(model, meas, guess, sol, t1, r, jr, bias, res, valid, free, phi, 0, STATUS_UNOBSERVABLE)
+        fit.message = f"condition number {fit.condition:.3g} of the scaled normal matrix at the start"
+        return fit
     lam = 1e-3 if lm else 0.0
     status = STATUS_NOT_CONVERGED
     it = gn_steps = 0
@@ -317,11 +323,13 @@ def refine(model: Model, env, meas: Measurements, guess: Guess, t1, free=None, s
         g = jr.T @ r
         try:
             gn = -np.linalg.solve(jtj, g)
-            sig = np.sqrt(np.abs(np.diag(np.linalg.inv(jtj))) * phi / dof)
+            # size of the undamped step in the metric of the formal covariance (σ² (JᵀJ)⁻¹):
+            # marginal σ would hide steps along well-determined combinations of correlated parameters
+            gn_size = np.sqrt(max(gn @ jtj @ gn, 0.0) / (phi / dof))
         except np.linalg.LinAlgError:
-            gn, sig = np.full(n_free, np.inf), np.zeros(n_free)
-        # converged: the undamped step is negligible against the formal σ of every parameter
-        if np.all(np.abs(gn) <= settings.step_tol * sig):
+            gn, gn_size = np.full(n_free, np.inf), np.inf
+        # converged: the undamped step is negligible against the formal uncertainty
+        if gn_size <= settings.step_tol:
             status = STATUS_OK
             break
         if it >= settings.lm_max_iter + settings.gn_max_iter or (lam == 0.0 and gn_steps >= settings.gn_max_iter):
@@ -343,7 +351,7 @@ def refine(model: Model, env, meas: Measurements, guess: Guess, t1, free=None, s
             lam = 1e-4 if lam == 0.0 else lam * 10.0  # a GN step that fails falls back to damping
         if not accepted:
             # no decrease possible: a minimum to within integration noise, if the step is small
-            if np.all(np.abs(gn) <= 0.1 * sig):
+            if gn_size <= 0.1:
                 status = STATUS_OK
             break
         phi_new = out[1] @ out[1]
@@ -360,16 +368,22 @@ def refine(model: Model, env, meas: Measurements, guess: Guess, t1, free=None, s
     return _finish(model, meas, guess, sol, t1, r, jr, bias, res, valid, free, phi, it, status)
 
 
+def _scaled_condition(jtj):
+    """Condition number of the normal matrix with unit diagonal (units drop out)."""
+    sc = 1.0 / np.sqrt(np.maximum(np.diag(jtj), 1e-300))
+    try:
+        return float(np.linalg.cond(jtj * sc[:, None] * sc[None, :]))
+    except np.linalg.LinAlgError:
+        return np.inf
+
+
 def _finish(model, meas, guess, sol, t1, r, jr, bias, res, valid, free, phi, it, status):
     m = len(r)
     n_free = int(free.sum())
     dof = max(m - n_free, 1)
     s2 = phi / dof
     jtj = jr.T @ jr
-    # condition and correlations on the column-scaled normal matrix (units drop out)
-    sc = 1.0 / np.sqrt(np.maximum(np.diag(jtj), 1e-300))
-    ns = jtj * sc[:, None] * sc[None, :]
-    cond = float(np.linalg.cond(ns))
+    cond = _scaled_condition(jtj)
     try:
         cov = np.linalg.inv(jtj) * s2
         corr = cov / np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
@@ -409,7 +423,7 @@ def fit_interval(model: Model, env, meas: Measurements, guess: Guess, t1, settin
 
 def _judge(fit: Fit, settings: Settings):
     """Status from the fit statistics: never a silent wrong answer."""
-    if fit.status == STATUS_OK:
+    if fit.status in (STATUS_OK, STATUS_UNOBSERVABLE):
         if not np.isfinite(fit.condition) or fit.condition > settings.max_condition or fit.covariance is None:
             fit.status, fit.message = STATUS_UNOBSERVABLE, f"condition number {fit.condition:.3g} of the scaled normal matrix"
         elif np.sqrt(fit.sigma2) > settings.bad_fit_factor:
@@ -590,7 +604,7 @@ def interval_bounds(t_first, t_last, interval_s, overlap_s):
     step = interval_s - overlap_s
     n = int(np.ceil((span - interval_s) / step - 1e-9)) + 1
     out = [(t_first + k * step, t_first + k * step + interval_s) for k in range(n)]
-    out[-1] = (max(t_last - interval_s, out[-2][0] + step) if n > 1 else t_first, t_last)
+    out[-1] = (t_last - interval_s, t_last)  # full length; it starts after its predecessor (n is minimal)
     return out
 
 
