@@ -23,7 +23,7 @@ TELEMETRY ?= data/foton_m3/telemetry.nc
 PARAMS    ?= params/foton_m3.yaml
 OUT       ?= reports
 KERNEL    := recon
-NOTEBOOKS := 00_models 01_data ch3_magnetometers
+NOTEBOOKS := 00_models 01_data ch3_magnetometers ch1_lsq  # ch3 first: ch1 takes its recommended sensors
 
 .PHONY: help setup test test-all lint data reports bench clean
 

@@ -18,11 +18,11 @@ def _best(fn, repeat=3):
 
 
 def main():
+    import yaml
+
     from . import dynamics, environment, geopotential, integrate, orbit, simulate
     from . import quaternion as quat
     from .paths import resolve
-
-    import yaml
 
     cfg = yaml.safe_load(resolve("params/foton_m3.yaml").read_text())
     sim = cfg["simulation"]
@@ -45,8 +45,30 @@ def main():
     t0 = _best(lambda: run(False))
     t1 = _best(lambda: run(True))
     print(f"attitude, one 6200-s interval: state only {t0:.3f} s; with variational equations {t1:.3f} s = {t1 / t0:.2f} × state only")
+    _bench_lsq(cfg, env, run(False), t0)
     ts = _best(lambda: simulate.simulate(resolve("params/foton_m3.yaml"), duration_s=3 * 3600.0), repeat=1)
     print(f"simulator: 3 h of flight in {ts:.2f} s")
+
+
+def _bench_lsq(cfg, env, truth, t_state):
+    """One 6200-s interval of batch LSQ on three sensors at 5–10 s (≈ 2700 vector samples)."""
+    from . import lsq
+    from . import quaternion as quat
+
+    rng = np.random.default_rng(1)
+    model = lsq.Model.from_params(cfg, ["M1", "M3", "M4"])
+    t = np.cumsum(rng.uniform(5.0, 10.0, 1300))
+    t = t[t < 6199.0]
+    q, _ = truth.state(t)
+    b = quat.rotate_inverse(q, env.at(t)[3])
+    h = np.einsum("sji,nj->nsi", model.mounts, b) + rng.normal(0.0, 200.0, (len(t), 3, 3))
+    meas = lsq.Measurements(t, h)
+    q0, w0 = truth.state(0.0)
+    warm = lsq.Guess(0.0, quat.multiply(q0, quat.from_rotation_vector(np.deg2rad([0.3, -0.2, 0.2]))), w0 + 2e-5, model.theta_prior.copy())
+    tw = _best(lambda: lsq.fit_interval(model, env, meas, warm, 6200.0))
+    tg = _best(lambda: lsq.first_guess(model, env, meas, 0.0, 6200.0), repeat=1)
+    print(f"batch LSQ, one 6200-s interval (3 sensors, {len(t)} samples): {tw:.2f} s from the previous interval's "
+          f"solution = {tw / t_state:.1f} × one state integration (target ≤ 1 s); global stage from nothing {tg:.2f} s")
 
 
 if __name__ == "__main__":

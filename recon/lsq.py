@@ -549,15 +549,42 @@ def kinematic_candidates(model: Model, env, meas: Measurements, t0, window_s=300
         w_abs = res.x + g0[0].T @ _WE
         out.append(Candidate(Guess(t0, q0, w_abs, model.theta_prior.copy()), float(c[0])))
     out.sort(key=lambda c: c.cost)
+    return _distinct(out, [])
+
+
+def _distinct(cands, tried, min_angle_rad=np.deg2rad(3.0), min_rate=np.deg2rad(0.02)):
+    out = []
+    for c in cands:
+        if all(quat.angle_between(c.guess.q0, o.guess.q0) > min_angle_rad or np.linalg.norm(c.guess.w0 - o.guess.w0) > min_rate
+               for o in tried + out):
+            out.append(c)
     return out
 
 
 def first_guess(model: Model, env, meas: Measurements, t0, t1, settings=Settings()):
     """Global stage: kinematic candidates, each grown with the full dynamics on windows that
-    double in length up to the interval. Returns (best Guess or None, message)."""
-    cands = kinematic_candidates(model, env, meas, t0, settings.first_window_s)
-    if not cands:
-        return None, "too few samples for the first guess"
+    double in length up to the interval. Returns (best Guess or None, message).
+
+    A short first window can be ambiguous (the field turns little, and a uniform rotation about
+    another axis fits as well), a long one violates the uniform-rotation model; the candidates
+    of windows of 1, ½, 2 and 4 × ``first_window_s`` are tried in turn until one fits.
+    """
+    tried, best, best_rms = [], None, np.inf
+    for factor in (1.0, 0.5, 2.0, 4.0):
+        window = factor * settings.first_window_s
+        cands = _distinct(kinematic_candidates(model, env, meas, t0, window), tried)
+        tried += cands
+        guess, rms = _grow(model, env, meas, t0, t1, cands, window, settings)
+        if guess is not None and rms < best_rms:
+            best, best_rms = guess, rms
+        if best_rms <= settings.bad_fit_factor:
+            break
+    if best is None:
+        return None, f"no candidate of {len(tried)} fits the interval"
+    return best, f"global stage: weighted RMS {best_rms:.2f} after growing"
+
+
+def _grow(model, env, meas, t0, t1, cands, window_s, settings):
     quick = Settings(**{**settings.__dict__, "lm_max_iter": 15, "gn_max_iter": 2})
     theta_free = model.free.copy()
     kin_free = theta_free.copy()
@@ -565,7 +592,7 @@ def first_guess(model: Model, env, meas: Measurements, t0, t1, settings=Settings
     best, best_rms = None, np.inf
     for cand in cands:
         guess = cand.guess
-        t_w = 2.0 * settings.first_window_s
+        t_w = 2.0 * window_s
         ok = True
         while True:
             t_end = min(t0 + t_w, t1)
@@ -587,9 +614,7 @@ def first_guess(model: Model, env, meas: Measurements, t0, t1, settings=Settings
             best, best_rms = guess, rms
             if rms <= settings.bad_fit_factor:
                 break
-    if best is None:
-        return None, f"no candidate of {len(cands)} fits the interval"
-    return best, f"global stage: weighted RMS {best_rms:.2f} after growing"
+    return best, best_rms
 
 
 # ------------------------------------------------------------------------------ the chain
@@ -668,7 +693,7 @@ def reconstruct(tel, cfg: dict, *, start=None, duration_s=None, sensors=None, in
     ``global_every_interval`` every interval is solved from the global stage alone (to measure
     how often it converges without help). ``progress`` is an optional callable(k, n, fit).
     """
-    from .epochs import as_datetime64, seconds_since
+    from .epochs import as_datetime64
 
     lsq_cfg = (cfg.get("methods") or {}).get("lsq", {})
     interval_s = float(interval_s or lsq_cfg.get("interval_s", 6200.0))
@@ -821,7 +846,11 @@ def product(chain: Chain, tel, *, step_s=10.0):
         tk = np.arange(fit.t0, fit.t1 + 1e-9, step_s)[:n_samp]
         t_int[k, : len(tk)] = tk
         qk, wk = fit.solution.state(tk)
-        q_int[k, : len(tk)], w_int[k, : len(tk)] = quat.make_continuous(quat.normalize(qk)), wk
+        qk = quat.make_continuous(quat.normalize(qk))
+        i0 = min(int(round((tk[0] - t_a) / step_s)), len(q) - 1)
+        if np.isfinite(q[i0, 0]) and qk[0] @ q[i0] < 0:  # same sign as the stitched series
+            qk = -qk
+        q_int[k, : len(tk)], w_int[k, : len(tk)] = qk, wk
         est[k] = np.concatenate([np.zeros(3), fit.guess.w0, fit.guess.theta])
         q0[k] = fit.guess.q0
         full = np.full((N_Z, N_Z), np.nan)

@@ -31,3 +31,12 @@ def save(fig, out_dir, name) -> list[Path]:
     for p in paths:
         fig.savefig(p, bbox_inches="tight")
     return paths
+
+
+def break_wraps(angle_deg, jump_deg=180.0):
+    """Copy of an angle series with NaN inserted where it wraps, so lines do not cross the panel."""
+    import numpy as np
+
+    a = np.array(angle_deg, dtype=float)
+    a[1:][np.abs(np.diff(a)) > jump_deg] = np.nan
+    return a

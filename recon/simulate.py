@@ -161,6 +161,8 @@ def simulate(params_path, duration_s=None, seed=None, *, noiseless=False):
     t_gyro = np.arange(0.0, duration_s, gcfg.get("step_s", 12.0))
     if mode == "sessions":  # one session a day (Foton M-2: 83 min, 12 s step)
         t_gyro = t_gyro[((t_gyro - gcfg.get("session_start_s", 0.0)) % 86400.0) < gcfg.get("session_s", 4980.0)]
+    if mode == "sessions" and len(t_gyro) == 0:
+        mode = "none"  # a segment shorter than the time to the first session has no rate data
     if mode != "none":
         _, w_g = att.state(t_gyro)
         m_g = np.asarray(cfg["gyro"]["sensor_to_body"], float)

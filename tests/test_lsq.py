@@ -9,7 +9,6 @@ from recon import dynamics, integrate, lsq
 from recon import quaternion as quat
 from recon.environment import Environment
 from recon.orbit import gost_density_function
-
 from tests.conftest import EPOCH
 
 MOUNTS = {"A": np.eye(3), "B": np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])}

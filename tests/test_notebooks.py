@@ -57,3 +57,16 @@ def test_ch3_magnetometers(tmp_path, short_telemetry):
     with xr.open_dataset(tmp_path / "magnetometer_pair.nc") as ds:
         assert ds.attrs["method"] == "magnetometer_pair" and ds.sizes["pair"] == 6
     assert (tmp_path / "figures" / "ch3_fig6_pair.pdf").exists()
+
+
+def test_ch1_lsq(tmp_path, short_telemetry):
+    _run("ch1_lsq.ipynb", tmp_path, telemetry=short_telemetry, sensors="M1 M3 M4", fig1_intervals=2)
+    import xarray as xr
+
+    with xr.open_dataset(tmp_path / "lsq_dynamic.nc") as ds:
+        assert ds.attrs["method"] == "lsq_dynamic"
+        assert {"quaternion", "omega", "gamma", "delta", "beta", "mag_bias", "residual", "attitude_sigma"} <= set(ds.data_vars)
+        assert (ds.status.values == "ok").all()
+        assert float(ds.overlap_rms_angle.max()) < 0.5 * 3.14159 / 180
+    for name in ("ch1_fig1_lsq", "ch1_lsq_residuals", "ch1_lsq_evolution", "ch1_lsq_errors"):
+        assert (tmp_path / "figures" / f"{name}.pdf").exists()

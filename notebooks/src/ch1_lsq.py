@@ -1,0 +1,153 @@
+# %% [markdown]
+# # Chapter 1 — Batch least squares with the full motion model, on overlapping intervals
+# The "integral statistical method" (METHODS.md §1b): on each interval the solution of the motion
+# equations that minimises Φ (2), the constant biases eliminated as residual means. Intervals of
+# `interval_s` overlapping by `overlap_s` form a chain; each starts from its predecessor and falls
+# back to the global first stage (no prior knowledge of the motion) when that fails.
+# Reproduces Fig. 1 (the first `fig1_intervals` intervals: γ, δ, β | ω | quaternion), the
+# residuals, a table of per-interval statistics, and the evolution of the motion over the run.
+# %% parameters
+telemetry = "data/foton_m3/telemetry.nc"
+params = "params/foton_m3.yaml"
+out_dir = "reports"
+start = None
+duration_s = None
+interval_s = None        # None: methods.lsq.interval_s of the parameter file
+overlap_s = None         # None: methods.lsq.overlap_s
+sensors = None           # None: the recommended set of <out_dir>/magnetometer_pair.nc, else `use: true`
+fig1_intervals = 11
+# %%
+import time
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+import xarray as xr
+import yaml
+from recon import frames, io, lsq, motion, plots, validation
+from recon.epochs import seconds_since
+from recon.paths import resolve
+
+plots.use_style()
+cfg = yaml.safe_load(resolve(params).read_text())
+tel = io.read_telemetry(resolve(telemetry), cfg)
+pair_product = resolve(out_dir) / "magnetometer_pair.nc"
+if sensors is None and pair_product.exists():
+    with xr.open_dataset(pair_product) as pp:
+        sensors = pp.attrs["recommended_sensors"].split()
+    print("sensors recommended by the magnetometer check:", sensors)
+elif isinstance(sensors, str):
+    sensors = sensors.replace(",", " ").split()
+tic = time.time()
+chain = lsq.reconstruct(tel, cfg, start=start, duration_s=duration_s, sensors=sensors, interval_s=interval_s, overlap_s=overlap_s)
+prod = lsq.product(chain, tel)
+path = io.write_product(prod, resolve(out_dir), "lsq_dynamic", params_path=resolve(params), input_path=resolve(telemetry))
+print(f"{len(chain.fits)} intervals in {time.time() - tic:.0f} s → {path}")
+print("status:", dict(zip(*np.unique(prod.status.values, return_counts=True))))
+print("global stage used on", int(prod.global_stage.sum()), "intervals")
+truth_path = resolve(telemetry).with_name("truth.nc")
+truth = xr.open_dataset(truth_path) if truth_path.exists() else None
+# %%
+stats = pd.DataFrame({
+    "start UTC": [str(t)[:19] for t in prod.interval_start.values],
+    "status": prod.status.values,
+    "weighted RMS": prod.weighted_rms.values.round(3),
+    "iter": prod.iterations.values,
+    "rejected": prod.n_rejected.values,
+    "cond": [f"{c:.1e}" for c in prod.condition.values],
+    "joint RMS [deg]": np.rad2deg(prod.overlap_rms_angle.values).round(3),
+    "joint max [deg]": np.rad2deg(prod.overlap_max_angle.values).round(3),
+})
+for k, s in enumerate(prod.sensor_used.values):
+    stats[f"RMS {s} [nT]"] = np.sqrt(np.mean(prod.residual_rms.values[:, k] ** 2, axis=1)).round(0)
+if truth is not None:
+    err_a, err_w = validation.per_interval(prod, truth)
+    stats["att err RMS [deg]"] = np.rad2deg(err_a).round(3)
+    stats["ω err RMS [rad/s]"] = [f"{e:.1e}" for e in err_w]
+print(stats.head(fig1_intervals).to_string())
+# %%
+n1 = min(fig1_intervals, len(chain.fits))
+fig, ax = plt.subplots(3, 1, figsize=(plots.PAGE_IN, 6.0), sharex=True)
+t_ref = prod.interval_start.values[0]
+colors = ["tab:blue", "tab:red"]
+for k in range(n1):
+    tk = prod.interval_time.values[k]
+    ok = np.isfinite(tk)
+    if not ok.any():
+        continue
+    tk = tk[ok]
+    q = prod.interval_quaternion.values[k][ok]
+    w = prod.interval_omega.values[k][ok]
+    r, v = chain.orbit.state(tk)
+    g, d, b = frames.quaternion_to_angles(q, r, v)
+    h = (tk - seconds_since(t_ref, chain.epoch)) / 3600
+    ls = "-" if k % 2 == 0 else "--"
+    for y, lab, c in ((g, "γ", "C0"), (d, "δ", "C1"), (b, "β", "C2")):
+        ax[0].plot(h, plots.break_wraps(np.rad2deg(y)), ls, color=c, label=lab if k == 0 else None)
+    for i in range(3):
+        ax[1].plot(h, np.rad2deg(w[:, i]), ls, color=f"C{i}", label=f"ω{i + 1}" if k == 0 else None)
+    for i in range(4):
+        ax[2].plot(h, q[:, i], ls, color=f"C{i}", label=f"q{i}" if k == 0 else None)
+    for a in ax:
+        a.axvline(h[0], color="0.6", lw=0.4)
+ax[0].set(ylabel="angle [deg]", ylim=(-180, 180))
+ax[1].set(ylabel="ω [deg/s]")
+ax[2].set(ylabel="quaternion", xlabel=f"hours from {str(t_ref)[:19]} UTC")
+for a in ax:
+    a.legend(ncol=4, loc="upper right", fontsize=6)
+ax[0].set_title(f"{cfg['satellite']}: batch LSQ, {n1} intervals (solid/dashed alternate; grey lines: interval starts)")
+plots.save(fig, out_dir, "ch1_fig1_lsq")
+# %%
+t_end1 = prod.interval_end.values[n1 - 1]
+res = prod.residual.sel(time_mag=slice(t_ref, t_end1), sensor=prod.sensor_used.values)
+hr = (res.time_mag.values - t_ref) / np.timedelta64(1, "h")
+fig, ax = plt.subplots(res.sizes["sensor"], 1, figsize=(plots.PAGE_IN, 1.3 * res.sizes["sensor"] + 0.5), sharex=True, squeeze=False)
+for k, s in enumerate(res.sensor.values):
+    for i, c in enumerate("xyz"):
+        ax[k, 0].plot(hr, res.values[:, k, i], ".", ms=0.6, label=c)
+    ax[k, 0].set(ylabel=f"{s} [nT]", ylim=(-1500, 1500))
+ax[0, 0].legend(ncol=3, markerscale=8)
+ax[-1, 0].set(xlabel=f"hours from {str(t_ref)[:19]} UTC")
+ax[0, 0].set_title("residuals: measured − model − bias")
+plots.save(fig, out_dir, "ch1_lsq_residuals")
+# %% [markdown]
+# ## Evolution of the motion over the run (and the truth, for a simulated flight)
+# %%
+t = seconds_since(prod.time.values, chain.epoch)
+r, v = chain.orbit.state(t)
+q, w = prod.quaternion.values, prod.omega.values
+ok = np.isfinite(q[:, 0])
+days = (prod.time.values - prod.time.values[0]) / np.timedelta64(1, "D")
+fig, ax = plt.subplots(3, 1, figsize=(plots.COLUMN_IN, 5.0), sharex=True)
+ax[0].plot(days[ok], np.rad2deg(motion.long_axis_rate(w[ok])), "C0.", ms=0.3, label="LSQ")
+ax[1].plot(days[ok], np.rad2deg(motion.transverse_rate(w[ok])), "C0.", ms=0.3)
+ax[2].plot(days[ok], np.rad2deg(motion.axis_to_orbit_normal(q[ok], r[ok], v[ok])), "C0.", ms=0.3)
+if truth is not None:
+    qt, wt = validation.truth_at(truth, prod.time.values)
+    ax[0].plot(days, np.rad2deg(motion.long_axis_rate(wt)), "k-", lw=0.4, label="truth")
+    ax[1].plot(days, np.rad2deg(motion.transverse_rate(wt)), "k-", lw=0.4)
+    ax[2].plot(days, np.rad2deg(motion.axis_to_orbit_normal(qt, r, v)), "k-", lw=0.4)
+ax[0].set(ylabel="ω₁ [deg/s]")
+ax[1].set(ylabel="transverse [deg/s]")
+ax[2].set(ylabel="x₁ to orbit normal [deg]", xlabel="days")
+ax[0].legend(markerscale=10)
+plots.save(fig, out_dir, "ch1_lsq_evolution")
+# %%
+if truth is not None:
+    ang, dw = validation.errors(prod, truth)
+    fig, ax = plt.subplots(2, 1, figsize=(plots.COLUMN_IN, 3.6), sharex=True)
+    ax[0].plot(days, np.rad2deg(ang), "C0-", lw=0.4, label="error")
+    ax[0].plot(days, 3 * np.rad2deg(np.linalg.norm(prod.attitude_sigma.values, axis=1)), "C3-", lw=0.4, label="3σ formal")
+    ax[1].semilogy(days, dw, "C0-", lw=0.4)
+    ax[1].semilogy(days, 3 * np.linalg.norm(prod.omega_sigma.values, axis=1), "C3-", lw=0.4)
+    ax[0].set(ylabel="attitude error [deg]")
+    ax[1].set(ylabel="|Δω| [rad/s]", xlabel="days")
+    ax[0].legend()
+    plots.save(fig, out_dir, "ch1_lsq_errors")
+    sel = prod.time.values <= t_end1
+    a1, w1 = validation.per_interval(prod, truth)
+    print(f"Fig. 1 span ({n1} intervals): attitude error RMS {np.rad2deg(validation.rms(ang[sel])):.3f} deg, "
+          f"ω error RMS {validation.rms(dw[sel]):.2e} rad/s, worst joint RMS {np.rad2deg(np.nanmax(prod.overlap_rms_angle.values[1:n1])):.3f} deg")
+    print(f"whole run ({len(a1)} intervals): attitude error RMS per interval median {np.rad2deg(np.nanmedian(a1)):.3f}, "
+          f"worst {np.rad2deg(np.nanmax(a1)):.3f} deg; ω median {np.nanmedian(w1):.2e}, worst {np.nanmax(w1):.2e} rad/s; "
+          f"joints ≤ 0.2°: {np.mean(np.rad2deg(prod.overlap_rms_angle.values[1:]) <= 0.2):.0%}")

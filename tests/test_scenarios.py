@@ -1,0 +1,98 @@
+"""The simulated flights against the published figures (FOTON_FACTS): rates, the long axis
+relative to the orbit normal, heights, the rate-sensor modes, the kinetic energy history.
+The numbers are printed (pytest -s) so they can be reported."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from recon import dynamics, frames, io, motion, simulate
+from recon.epochs import seconds_since
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _summary(truth):
+    t = seconds_since(truth.time.values, truth.time.values[0])
+    q, w, r, v = truth.quaternion.values, truth.omega.values, truth.position.values, truth.velocity.values
+    return (np.rad2deg(motion.long_axis_rate(w)), np.rad2deg(motion.transverse_rate(w)),
+            np.rad2deg(motion.axis_to_orbit_normal(q, r, v)), t)
+
+
+# published (FOTON_FACTS): M-2 on 2005-06-09 1.1 °/s long axis, 0.11 °/s transverse;
+# Foton-12 at the end ~1 °/s and ~0.15 °/s; both with the long axis within 60° of the orbit normal
+@pytest.mark.parametrize("flight, long_axis, transverse", [("foton_m2", 1.1, 0.11), ("foton_12", 1.0, 0.15)])
+def test_segment_rates_match_the_published_ones(flight, long_axis, transverse):
+    _, truth, _ = simulate.simulate(ROOT / "params" / f"{flight}.yaml", duration_s=7200.0)
+    w1, wt, ang, _ = _summary(truth)
+    print(f"\n{flight}: long-axis {w1.mean():.3f} °/s (published ~{long_axis}), transverse {wt.mean():.3f} °/s "
+          f"(~{transverse}), long axis to orbit normal {ang.mean():.1f}° (max {ang.max():.1f}°)")
+    assert abs(w1.mean() - long_axis) < 0.15 * long_axis
+    assert abs(wt.mean() - transverse) < 0.3 * transverse
+    assert ang.mean() <= 60.0
+
+
+# published perigee–apogee heights (catalogue convention: a(1 ∓ e) − R_eq from the mean elements)
+@pytest.mark.parametrize("flight, perigee_km, apogee_km", [("foton_m2", 256.0, 287.0), ("foton_12", 220.0, 380.0),
+                                                             ("foton_m3", 259.0, 280.0)])
+def test_orbit_heights_match_the_published_ones(flight, perigee_km, apogee_km):
+    """M-2: 258–291 km (05-31) and 255–284 km (06-15), so ~256–287 km on the 06-08 segment;
+    Foton-12: 220 × 380 km; M-3: 259–280 km. The simulated orbit's heights above the ellipsoid
+    stay inside the range the estimators' atmosphere model covers."""
+    from sgp4.api import Satrec
+
+    cfg = yaml.safe_load((ROOT / "params" / f"{flight}.yaml").read_text())
+    sat = Satrec.twoline2rv(*cfg["simulation"]["tle"])
+    hp, ha = sat.altp * sat.radiusearthkm, sat.alta * sat.radiusearthkm
+    tel, _, _ = simulate.simulate(ROOT / "params" / f"{flight}.yaml", duration_s=6000.0)
+    h = frames.geodetic_from_greenwich(tel.position.values)[2] / 1e3
+    print(f"\n{flight}: TLE perigee {hp:.0f} km, apogee {ha:.0f} km (published {perigee_km:.0f}–{apogee_km:.0f}); "
+          f"geodetic height {h.min():.0f}–{h.max():.0f} km")
+    assert abs(hp - perigee_km) < 5.0 and abs(ha - apogee_km) < 5.0
+    assert 200.0 < h.min() and h.max() < 420.0
+
+
+def test_rate_sensor_sessions_and_absence(tmp_path):
+    cfg = yaml.safe_load((ROOT / "params" / "foton_m2.yaml").read_text())
+    cfg["simulation"]["gyro"].update(session_start_s=600.0, session_s=1800.0)
+    p = tmp_path / "m2.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    tel, _, _ = simulate.simulate(p, duration_s=3600.0)
+    t = seconds_since(tel.time_gyro.values, np.datetime64(cfg["simulation"]["start"]))
+    assert t.min() >= 600.0 and t.max() < 2400.0 and np.allclose(np.diff(t), 12.0)
+    tel, _, _ = simulate.simulate(ROOT / "params" / "foton_12.yaml", duration_s=600.0)
+    assert "gyro" not in tel and "time_gyro" not in tel.coords
+    io.validate_telemetry(tel, yaml.safe_load((ROOT / "params" / "foton_12.yaml").read_text()))
+
+
+def test_bad_gyro_mode(tmp_path):
+    cfg = yaml.safe_load((ROOT / "params" / "foton_12.yaml").read_text())
+    cfg["simulation"]["gyro"] = {"mode": "sometimes"}
+    p = tmp_path / "f12.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    with pytest.raises(ValueError, match="gyro.mode"):
+        simulate.simulate(p, duration_s=600.0)
+
+
+@pytest.mark.slow
+def test_whole_m3_flight_rates_and_energy():
+    """Published M-3: very small rates at the start, ~0.5 °/s long axis and ~0.18 °/s transverse
+    at the end. The kinetic energy gained over the flight is, within 20 %, the work of the
+    constant body torque (the other torques do little net work)."""
+    _, truth, _ = simulate.simulate(ROOT / "params" / "foton_m3.yaml")
+    w1, wt, ang, t = _summary(truth)
+    first, last = t < 6 * 3600, t > t[-1] - 6 * 3600
+    print(f"\nM-3 first 6 h: {w1[first].mean():.3f} / {wt[first].mean():.3f} °/s; last 6 h: {w1[last].mean():.3f} °/s long axis "
+          f"(published ~0.5), {wt[last].mean():.3f} °/s transverse (~0.18); axis to normal {ang.mean():.0f}° mean, "
+          f"{np.mean(ang <= 60):.0%} of the time ≤ 60°")
+    assert np.hypot(w1[first].mean(), wt[first].mean()) < 0.1
+    assert 0.4 <= w1[last].mean() <= 0.7
+    assert 0.09 <= wt[last].mean() <= 0.27  # a factor 2 of the published ~0.18 (see the issue note)
+    inertia = np.asarray(truth.attrs["inertia_kgm2"])
+    w = truth.omega.values
+    energy = dynamics.kinetic_energy(w, inertia)
+    work = np.sum(w[:-1] @ truth.theta.values[9:12]) * float(np.diff(t[:2])[0])
+    print(f"kinetic energy {energy[0]:.2e} → {energy[-1]:.3f} J; work of the constant torque {work:.3f} J")
+    assert abs((energy[-1] - energy[0]) / work - 1.0) < 0.2
