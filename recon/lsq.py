@@ -386,7 +386,8 @@ def _finish(model, meas, guess, sol, t1, r, jr, bias, res, valid, free, phi, it,
     cond = _scaled_condition(jtj)
     try:
         cov = np.linalg.inv(jtj) * s2
-        corr = cov / np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
+        with np.errstate(invalid="ignore"):  # a numerically singular case can have a negative diagonal
+            corr = cov / np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
         maxcorr = float(np.max(np.abs(corr - np.eye(n_free))))
     except np.linalg.LinAlgError:
         cov, maxcorr = None, np.nan

@@ -78,3 +78,17 @@ def test_degenerate_and_bad_input():
     assert np.isnan(r).all() and mm.fit_pair(fixed, r).status == "too_few_samples"
 
 
+
+
+@pytest.mark.parametrize("name", ["foton_m2", "foton_12"])
+def test_screening_on_the_other_flights(name):
+    """Six sensors with two disturbed (M-2) and five with one (Foton-12): exactly those flagged."""
+    params = resolve(f"params/{name}.yaml")
+    tel, truth, _ = simulate.simulate(params, duration_s=6 * 3600.0)
+    ds = mm.analyse_all_pairs(tel, yaml.safe_load(params.read_text()), window_s=2 * 3600.0)
+    flagged = {s for s, f in zip(ds.sensor.values, ds.sensor_flag.values, strict=True) if f}
+    disturbed = {s for s, f in zip(truth.sensor.values, truth.disturbed.values, strict=True) if f}
+    print(name, "screening:", dict(zip(ds.sensor.values, ds.screening_reason.values, strict=True)))
+    assert flagged == disturbed and len(disturbed) == (2 if name == "foton_m2" else 1)
+    n = tel.sizes["sensor"]
+    assert ds.sizes["pair"] == n * (n - 1) // 2
