@@ -296,12 +296,13 @@ def _scatter(dz_free, free):
     return dz
 
 
-def refine(model: Model, env, meas: Measurements, guess: Guess, t1, free=None, settings=Settings(),
+def refine(model: Model, env, meas: Measurements, guess: Guess, t1, free=None, settings=None,
            lm=True):
     """Levenberg–Marquardt (Marquardt's diag(JᵀJ) scaling) then Gauss–Newton from ``guess``.
 
     Returns a :class:`Fit` (without the rejection loop, see :func:`fit_interval`).
     """
+    settings = settings or Settings()
     free = model.free if free is None else free
     n_free = int(free.sum())
     try:
@@ -399,10 +400,11 @@ def _finish(model, meas, guess, sol, t1, r, jr, bias, res, valid, free, phi, it,
                int(meas.rejected.sum()), it, cond, maxcorr, rejected=meas.rejected.copy())
 
 
-def fit_interval(model: Model, env, meas: Measurements, guess: Guess, t1, settings=Settings(), lm=True):
+def fit_interval(model: Model, env, meas: Measurements, guess: Guess, t1, settings=None, lm=True):
     """:func:`refine` with iterative k·σ rejection: a sample (one sensor's three axes) whose
     residual exceeds ``reject_sigma`` × that sensor-axis' RMS on any axis is rejected and the
     fit repeated from the current solution, until the rejected set stops changing."""
+    settings = settings or Settings()
     if (meas.valid.sum(axis=1) > 0).sum() < settings.min_samples:
         return Fit(guess.t0, t1, STATUS_FEW, guess, message=f"{int((meas.valid.sum(axis=1) > 0).sum())} usable samples")
     fit = refine(model, env, meas, guess, t1, settings=settings, lm=lm)
@@ -553,7 +555,10 @@ def kinematic_candidates(model: Model, env, meas: Measurements, t0, window_s=300
     return _distinct(out, [])
 
 
-def _distinct(cands, tried, min_angle_rad=np.deg2rad(3.0), min_rate=np.deg2rad(0.02)):
+_DISTINCT_ANGLE, _DISTINCT_RATE = np.deg2rad(3.0), np.deg2rad(0.02)  # candidates closer than this are one
+
+
+def _distinct(cands, tried, min_angle_rad=_DISTINCT_ANGLE, min_rate=_DISTINCT_RATE):
     out = []
     for c in cands:
         if all(quat.angle_between(c.guess.q0, o.guess.q0) > min_angle_rad or np.linalg.norm(c.guess.w0 - o.guess.w0) > min_rate
@@ -562,7 +567,7 @@ def _distinct(cands, tried, min_angle_rad=np.deg2rad(3.0), min_rate=np.deg2rad(0
     return out
 
 
-def first_guess(model: Model, env, meas: Measurements, t0, t1, settings=Settings()):
+def first_guess(model: Model, env, meas: Measurements, t0, t1, settings=None):
     """Global stage: kinematic candidates, each grown with the full dynamics on windows that
     double in length up to the interval. Returns (best Guess or None, message).
 
@@ -570,6 +575,7 @@ def first_guess(model: Model, env, meas: Measurements, t0, t1, settings=Settings
     another axis fits as well), a long one violates the uniform-rotation model; the candidates
     of windows of 1, ½, 2 and 4 × ``first_window_s`` are tried in turn until one fits.
     """
+    settings = settings or Settings()
     tried, best, best_rms = [], None, np.inf
     for factor in (1.0, 0.5, 2.0, 4.0):
         window = factor * settings.first_window_s

@@ -37,7 +37,8 @@ class PairFit:
     status: str                     # "ok" | "unobservable" | "too_few_samples"
 
 
-def _nan_fit(status, sv=np.full(3, np.nan), n_used=0, n_rej=0):
+def _nan_fit(status, sv=None, n_used=0, n_rej=0):
+    sv = np.full(3, np.nan) if sv is None else sv
     return PairFit(np.full((3, 3), np.nan), np.full(3, np.nan), np.nan, np.nan, np.full(3, np.nan), sv, n_used, n_rej, status)
 
 
@@ -130,7 +131,8 @@ def attitude_independent_bias(h, field_magnitude, *, reject_sigma=4.0):
     use = ok.copy()
     b = np.zeros(3)
     for _ in range(5):
-        res = least_squares(lambda x: np.linalg.norm(h[use] - x, axis=1) - field_magnitude[use], b)
+        hu, fu = h[use], field_magnitude[use]
+        res = least_squares(lambda x, hu=hu, fu=fu: np.linalg.norm(hu - x, axis=1) - fu, b)
         b = res.x
         r = np.linalg.norm(h - b, axis=1) - field_magnitude
         s = np.sqrt(np.mean(r[use] ** 2))
