@@ -76,6 +76,21 @@ def _switching_offset(rng, t, amp_nT, period_s):
     return out
 
 
+def truth_environment(sim: dict, epoch, duration_s):
+    """The truth orbit (30×30 geopotential, NRLMSIS drag, from the synthetic TLE's state at the
+    start) and the environment the truth rotation sees along it, over [0, duration_s + 60]."""
+
+    def rho_truth(r, times):
+        return msis.density(r, times, sim.get("msis_indices"))
+
+    tle = orbit.TLEOrbit(*sim["tle"], epoch)
+    r0, v0 = tle.state(0.0)
+    truth_orbit = orbit.propagate(r0, v0, epoch, duration_s + 120.0, field=geopotential.egm2008(30),
+                                  drag=orbit.Drag(sim["ballistic_m2_kg"], rho_truth))
+    env = Environment.from_orbit(truth_orbit, 0.0, duration_s + 60.0, density=rho_truth, step_s=20.0, margin_s=0.0)
+    return truth_orbit, env
+
+
 def simulate(params_path, duration_s=None, seed=None, *, noiseless=False):
     """Simulate a flight from ``params_path``; returns (telemetry Dataset, truth Dataset, Truth)."""
     params_path = resolve(params_path)
@@ -86,19 +101,10 @@ def simulate(params_path, duration_s=None, seed=None, *, noiseless=False):
     epoch = as_datetime64(sim["start"])
     duration_s = float(sim["duration_s"] if duration_s is None else duration_s)
 
-    # --- truth orbit: 30×30 geopotential, NRLMSIS drag
-    tle = orbit.TLEOrbit(*sim["tle"], epoch)
-    r0, v0 = tle.state(0.0)
-
-    def rho_truth(r, times):
-        return msis.density(r, times, sim.get("msis_indices"))
-
-    truth_orbit = orbit.propagate(r0, v0, epoch, duration_s + 120.0, field=geopotential.egm2008(30),
-                                  drag=orbit.Drag(sim["ballistic_m2_kg"], rho_truth))
+    truth_orbit, env = truth_environment(sim, epoch, duration_s)
     # --- truth rotation
     body = dynamics.RigidBody(sim["inertia_kgm2"])
     theta = np.concatenate([sim["p_m3"], sim["k_kgm2_s"], sim["m_Am2"], sim.get("torque_Nm", [0.0, 0.0, 0.0])])
-    env = Environment.from_orbit(truth_orbit, 0.0, duration_s + 60.0, density=rho_truth, step_s=20.0, margin_s=0.0)
     q0 = quat.normalize(np.asarray(sim["initial_quaternion"], float))
     w0 = np.deg2rad(np.asarray(sim["initial_omega_deg_s"], float))
     att = integrate_attitude(body, env, 0.0, q0, w0, theta, duration_s + 60.0, sensitivities=False, epoch=epoch)

@@ -10,14 +10,29 @@ from .epochs import seconds_since
 
 
 def truth_at(truth: xr.Dataset, times):
-    """Truth (q, ω) at product times, by interpolation of the 5-s truth series (quaternions
-    are interpolated component-wise and renormalised: at 5 s the error is < 1e-6 rad)."""
+    """Truth (q, ω) at product times, interpolated from the 5-s truth series.
+
+    q by cubic Hermite interpolation with the kinematic derivative q̇ = ½ q ⊗ (0, ω − Gᵀ ω_E)
+    (the truth carries ω), then renormalised; ω by a cubic spline. At 5 s and 1.2 °/s this is
+    accurate to ~1e-7 rad (linear interpolation of the components would give 1e-3 rad).
+    """
+    from scipy.interpolate import CubicHermiteSpline, CubicSpline
+
+    from .constants import OMEGA_EARTH
+
     t_truth = seconds_since(truth["time"].values, truth["time"].values[0])
     t = seconds_since(times, truth["time"].values[0])
     if t.min() < t_truth[0] - 1e-6 or t.max() > t_truth[-1] + 1e-6:
         raise ValueError("product times outside the truth span")
-    q = np.stack([np.interp(t, t_truth, truth["quaternion"].values[:, i]) for i in range(4)], -1)
-    w = np.stack([np.interp(t, t_truth, truth["omega"].values[:, i]) for i in range(3)], -1)
+    i0 = max(np.searchsorted(t_truth, t.min()) - 3, 0)
+    i1 = min(np.searchsorted(t_truth, t.max()) + 3, len(t_truth))
+    tt = t_truth[i0:i1]
+    qt = quat.make_continuous(truth["quaternion"].values[i0:i1])
+    wt = truth["omega"].values[i0:i1]
+    w_rel = wt - quat.rotate_inverse(qt, np.array([0.0, 0.0, OMEGA_EARTH]))
+    qdot = 0.5 * quat.multiply(qt, np.concatenate([np.zeros((len(tt), 1)), w_rel], axis=1))
+    q = CubicHermiteSpline(tt, qt, qdot, axis=0)(t)
+    w = CubicSpline(tt, wt, axis=0)(t)
     return quat.normalize(q), w
 
 

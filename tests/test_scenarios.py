@@ -96,3 +96,19 @@ def test_whole_m3_flight_rates_and_energy():
     work = np.sum(w[:-1] @ truth.theta.values[9:12]) * float(np.diff(t[:2])[0])
     print(f"kinetic energy {energy[0]:.2e} → {energy[-1]:.3f} J; work of the constant torque {work:.3f} J")
     assert abs((energy[-1] - energy[0]) / work - 1.0) < 0.2
+
+
+def test_truth_interpolates_to_a_thousandth_of_a_degree():
+    """The 5-s truth series, interpolated with its ω (recon.validation.truth_at), reproduces the
+    integrated truth between samples to < 0.001°, even at the M-2 rate of 1.1 °/s."""
+    from recon import quaternion as quat
+    from recon import validation
+    from recon.epochs import at_seconds
+
+    _, truth_ds, truth = simulate.simulate(ROOT / "params" / "foton_m2.yaml", duration_s=1800.0)
+    t = np.arange(2.5, 1790.0, 5.0) + 0.37
+    q, w = validation.truth_at(truth_ds, at_seconds(t, truth.epoch))
+    q_ref, w_ref = truth.attitude.state(t)
+    err = np.rad2deg(quat.angle_between(q, quat.normalize(q_ref)))
+    print(f"\ntruth interpolation between 5-s samples: max {err.max():.2e}°, ω {np.abs(w - w_ref).max():.1e} rad/s")
+    assert err.max() < 1e-3 and np.abs(w - w_ref).max() < 1e-7

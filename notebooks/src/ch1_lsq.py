@@ -118,19 +118,22 @@ r, v = chain.orbit.state(t)
 q, w = prod.quaternion.values, prod.omega.values
 ok = np.isfinite(q[:, 0])
 days = (prod.time.values - prod.time.values[0]) / np.timedelta64(1, "D")
+orbit_s = 5400.0  # means over about one orbit, as the papers quote the rates
+est = motion.summary(t[ok], q[ok], w[ok], r[ok], v[ok], window_s=orbit_s)
 fig, ax = plt.subplots(3, 1, figsize=(plots.COLUMN_IN, 5.0), sharex=True)
-ax[0].plot(days[ok], np.rad2deg(motion.long_axis_rate(w[ok])), "C0.", ms=0.3, label="LSQ")
-ax[1].plot(days[ok], np.rad2deg(motion.transverse_rate(w[ok])), "C0.", ms=0.3)
-ax[2].plot(days[ok], np.rad2deg(motion.axis_to_orbit_normal(q[ok], r[ok], v[ok])), "C0.", ms=0.3)
+d_est = (est[:, 0] - t[0]) / 86400
+for i, lab in enumerate(("ω₁ [deg/s]", "transverse rate [deg/s]", "x₁ to orbit normal [deg]")):
+    ax[i].plot(d_est, est[:, i + 1], "C0o", ms=1.5, label="LSQ")
+    ax[i].set(ylabel=lab)
 if truth is not None:
     qt, wt = validation.truth_at(truth, prod.time.values)
-    ax[0].plot(days, np.rad2deg(motion.long_axis_rate(wt)), "k-", lw=0.4, label="truth")
-    ax[1].plot(days, np.rad2deg(motion.transverse_rate(wt)), "k-", lw=0.4)
-    ax[2].plot(days, np.rad2deg(motion.axis_to_orbit_normal(qt, r, v)), "k-", lw=0.4)
-ax[0].set(ylabel="ω₁ [deg/s]")
-ax[1].set(ylabel="transverse [deg/s]")
-ax[2].set(ylabel="x₁ to orbit normal [deg]", xlabel="days")
-ax[0].legend(markerscale=10)
+    tru = motion.summary(t, qt, wt, r, v, window_s=orbit_s)
+    for i in range(3):
+        ax[i].plot((tru[:, 0] - t[0]) / 86400, tru[:, i + 1], "k-", lw=0.5, label="truth")
+ax[2].axhline(60.0, color="0.5", lw=0.5, ls=":")
+ax[2].set(xlabel="days")
+ax[0].legend()
+ax[0].set_title("orbit means (5400 s)")
 plots.save(fig, out_dir, "ch1_lsq_evolution")
 # %%
 if truth is not None:
