@@ -66,9 +66,9 @@ simulation:
   tle:
     - "1 25883U 99048A   99262.00000000  .00040000  00000-0  45000-3 0  9990"
     - "2 25883  62.8000  40.0000 0119794  60.0000 300.0000 15.90815360  1603"
-  ballistic_m2_kg: 0.0037
+  ballistic_m2_kg: 0.0037              # assumed
   inertia_kgm2: [3600.0, 7700.0, 7450.0]
-  p_m3: [1.4, 0.03, -0.02]
+  p_m3: [1.4, 0.03, -0.02]             # assumed: truth aerodynamic parameter
   k_kgm2_s: [0.5, 0.2, -0.3]           # assumed
   m_Am2: [6.0, 8.0, -10.0]             # assumed
   torque_Nm: [2.0e-5, 1.0e-6, 1.0e-6]  # assumed

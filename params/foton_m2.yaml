@@ -71,9 +71,9 @@ simulation:
   tle:
     - "1 28686U 05020A   05159.00000000  .00040000  00000-0  45000-3 0  9993"
     - "2 28686  62.9700 200.0000 0023310  90.0000 270.0000 16.01053539  1289"
-  ballistic_m2_kg: 0.0035
+  ballistic_m2_kg: 0.0035              # assumed: truth differs from the estimator's guess
   inertia_kgm2: [3700.0, 7900.0, 7650.0]
-  p_m3: [0.9, -0.02, 0.03]
+  p_m3: [0.9, -0.02, 0.03]             # assumed: truth aerodynamic parameter
   k_kgm2_s: [-0.4, 0.3, 0.2]           # assumed
   m_Am2: [-8.0, 10.0, 3.0]             # assumed
   torque_Nm: [2.5e-5, -1.0e-6, 2.0e-6] # assumed: 1.1 °/s on 06-09 → ~1.3 °/s on 06-14 (published)

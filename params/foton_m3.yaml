@@ -66,14 +66,14 @@ simulation:                            # truth of the embedded simulated flight 
   p_m3: [1.2, 0.02, -0.01]             # truth aerodynamic parameter
   k_kgm2_s: [0.6, -0.25, 0.15]         # truth gyrostatic moment (fans, pumps) # assumed
   m_Am2: [12.0, -6.0, 4.0]             # truth own dipole # assumed
-  # initial attitude, rates and the transverse torque: one of 140 random draws (|ω0| ≲ 0.05 °/s, transverse
-  # torque ≲ 5e-6 N·m), the one that reproduces the published end state (0.47 °/s long axis, 0.18 °/s
-  # transverse, long axis within 60° of the orbit normal over the second half of the flight)
-  initial_omega_deg_s: [-0.0243, 0.0052, -0.0061]   # "very small rates" at separation
-  initial_quaternion: [0.4807, -0.1462, 0.1893, 0.8436]
+  # initial attitude, rates and the transverse torque: the best of ~250 random draws (|ω0| ≲ 0.05 °/s,
+  # transverse torque ≲ 5e-6 N·m) for the published end state (~0.5 °/s long axis, ~0.18 °/s transverse,
+  # long axis within 60° of the orbit normal); the slow phase is chaotic, so nothing simpler pins it
+  initial_omega_deg_s: [0.0261, 0.029, 0.0187]   # "very small rates" at separation
+  initial_quaternion: [0.7008, 0.3114, 0.6113, 0.1955]
   # the estimator's atmosphere is GOST; the truth uses NRLMSIS 2.1 (pymsis) with the actual indices
   truth_atmosphere: nrlmsis2.1
-  torque_Nm: [3.0e-5, -3.2e-6, -3.1e-6]  # constant body torque (KIAM 2007-32 refined model) # assumed: spins the long axis up to ~0.5 °/s in 12 d
+  torque_Nm: [3.0e-5, 1.0e-7, 3.3e-6]  # constant body torque (KIAM 2007-32 refined model) # assumed: spins the long axis up to ~0.5 °/s in 12 d
   mag_step_s: [5.0, 10.0]
   quantum_nT: 16.0                     # assumed sensor resolution
   spike_fraction: 5.0e-4

@@ -21,7 +21,10 @@ cfg = yaml.safe_load(resolve(params).read_text())
 tel = io.read_telemetry(resolve(telemetry), cfg)
 t0 = np.datetime64(start) if start else tel.time_mag.values[0]
 t1 = t0 + np.timedelta64(int(duration_s * 1e9), "ns") if duration_s else tel.time_mag.values[-1]
-tel = tel.sel(time_mag=slice(t0, t1), time_gyro=slice(t0, t1))
+tel = tel.sel(time_mag=slice(t0, t1))
+has_gyro = "gyro" in tel
+if has_gyro:
+    tel = tel.sel(time_gyro=slice(t0, t1))
 hours = lambda t: (t - t0) / np.timedelta64(1, "h")
 truth_path = resolve(telemetry).with_name("truth.nc")
 truth = xr.open_dataset(truth_path).sel(time=slice(t0, t1)) if truth_path.exists() else None
@@ -37,12 +40,15 @@ ax[0].legend(ncol=3, markerscale=10)
 ax[-1].set(xlabel=f"hours from {str(t0)[:19]} UTC")
 plots.save(fig, out_dir, "01_magnetometers_raw")
 # %%
-fig, ax = plt.subplots(figsize=(plots.PAGE_IN, 2.2))
-for i in range(3):
-    ax.plot(hours(tel.time_gyro.values), np.rad2deg(tel.gyro.values[:, i]), ".", ms=0.5, label=f"axis {i+1}")
-ax.set(xlabel=f"hours from {str(t0)[:19]} UTC", ylabel="rate sensor [deg/s]")
-ax.legend(ncol=3, markerscale=10)
-plots.save(fig, out_dir, "01_rate_sensor")
+if has_gyro:
+    fig, ax = plt.subplots(figsize=(plots.PAGE_IN, 2.2))
+    for i in range(3):
+        ax.plot(hours(tel.time_gyro.values), np.rad2deg(tel.gyro.values[:, i]), ".", ms=0.5, label=f"axis {i+1}")
+    ax.set(xlabel=f"hours from {str(t0)[:19]} UTC", ylabel="rate sensor [deg/s]")
+    ax.legend(ncol=3, markerscale=10)
+    plots.save(fig, out_dir, "01_rate_sensor")
+else:
+    print("no rate-sensor data in this telemetry")
 # %%
 if truth is not None:
     th = hours(truth.time.values)
