@@ -569,25 +569,46 @@ def _distinct(cands, tried, min_angle_rad=_DISTINCT_ANGLE, min_rate=_DISTINCT_RA
 
 def first_guess(model: Model, env, meas: Measurements, t0, t1, settings=None):
     """Global stage: kinematic candidates, each grown with the full dynamics on windows that
-    double in length up to the interval. Returns (best Guess or None, message).
+    double in length up to the interval end. Returns (best Guess at t0 or None, message).
 
     A short first window can be ambiguous (the field turns little, and a uniform rotation about
     another axis fits as well), a long one violates the uniform-rotation model; the candidates
-    of windows of 1, ½, 2 and 4 × ``first_window_s`` are tried in turn until one fits.
+    of windows of 1, ½, 2 and 4 × ``first_window_s`` are tried in turn until one fits. The
+    windows start at the first sample of the interval (a telemetry gap may open it) and, when
+    none of those fits, at the first samples after one and two thirds of it; a solution found
+    from a later start is propagated back to t0 with the motion equations.
     """
     settings = settings or Settings()
+    has_data = meas.valid.any(axis=1)
+    t_data = meas.t_s[has_data]
+    if len(t_data) < 20:
+        return None, "too few samples for the first guess"
     tried, best, best_rms = [], None, np.inf
-    for factor in (1.0, 0.5, 2.0, 4.0):
-        window = factor * settings.first_window_s
-        cands = _distinct(kinematic_candidates(model, env, meas, t0, window), tried)
-        tried += cands
-        guess, rms = _grow(model, env, meas, t0, t1, cands, window, settings)
-        if guess is not None and rms < best_rms:
-            best, best_rms = guess, rms
+    for frac in (0.0, 1.0 / 3.0, 2.0 / 3.0):
+        i = np.searchsorted(t_data, t0 + frac * (t1 - t0))
+        if i >= len(t_data) or t1 - t_data[i] < 0.3 * (t1 - t0):
+            continue
+        ts = float(t_data[i])
+        for factor in (1.0, 0.5, 2.0, 4.0):
+            window = factor * settings.first_window_s
+            cands = _distinct(kinematic_candidates(model, env, meas, ts, window), tried)
+            tried += cands
+            guess, rms = _grow(model, env, meas, ts, t1, cands, window, settings)
+            if guess is not None and rms < best_rms:
+                best, best_rms = guess, rms
+            if best_rms <= settings.bad_fit_factor:
+                break
         if best_rms <= settings.bad_fit_factor:
             break
     if best is None:
         return None, f"no candidate of {len(tried)} fits the interval"
+    if best.t0 > t0 + 1e-6:
+        try:
+            back = integrate_attitude(model.body, env, best.t0, best.q0, best.w0, best.theta, t0, sensitivities=False)
+        except (RuntimeError, ValueError) as exc:
+            return None, f"the solution from {best.t0 - t0:.0f} s could not be propagated back: {exc}"
+        q, w = back.state(t0)
+        best = Guess(t0, quat.normalize(q), w, best.theta)
     return best, f"global stage: weighted RMS {best_rms:.2f} after growing"
 
 

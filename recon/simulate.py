@@ -43,6 +43,8 @@ class Truth:
     orbit: object
     attitude: object
     theta: np.ndarray
+    environment: object = None
+    body: object = None
 
     def field_body(self, t_s):
         """Exact model field in body axes [nT] at times t_s (IGRF at the truth position)."""
@@ -108,7 +110,7 @@ def simulate(params_path, duration_s=None, seed=None, *, noiseless=False):
     q0 = quat.normalize(np.asarray(sim["initial_quaternion"], float))
     w0 = np.deg2rad(np.asarray(sim["initial_omega_deg_s"], float))
     att = integrate_attitude(body, env, 0.0, q0, w0, theta, duration_s + 60.0, sensitivities=False, epoch=epoch)
-    truth = Truth(epoch, truth_orbit, att, theta)
+    truth = Truth(epoch, truth_orbit, att, theta, env, body)
 
     t_truth = np.arange(0.0, duration_s + 1e-9, TRUTH_STEP_S)
     q_t, w_t = att.state(t_truth)
