@@ -698,12 +698,28 @@ def telemetry_orbit(tel, epoch):
 
 
 def environment_factory(cfg: dict, orbit, epoch, t_span):
-    """f(t0, t1) → Environment with the estimator's atmosphere (GOST) and IGRF on [t0, t1]."""
+    """f(t0, t1) → Environment with the estimator's atmosphere and IGRF on [t0, t1].
+
+    ``atmosphere.model`` in the parameter file: GOST R 25645.166-2004 (the dissertation's model,
+    the default) or NRLMSIS 2.1. On our simulated flights NRLMSIS *is* the truth atmosphere, so
+    every accuracy figure we quote uses GOST; the option is for real data. ``atmosphere.indices``
+    overrides the historical indices: {f107, f81, kp} for GOST, {f107, f107a, ap} for NRLMSIS.
+    """
     from .environment import Environment
     from .orbit import gost_density_function
 
-    indices = (cfg.get("atmosphere") or {}).get("indices")
-    rho = gost_density_function(epoch, t_span, indices)
+    atm = cfg.get("atmosphere") or {}
+    indices = atm.get("indices")
+    name = str(atm.get("model", "GOST")).lower()
+    if name.startswith("gost"):
+        rho = gost_density_function(epoch, t_span, indices)
+    elif "msis" in name:
+        from . import msis
+
+        def rho(r, times):
+            return msis.density(r, times, indices)
+    else:
+        raise ValueError(f"atmosphere.model {atm.get('model')!r}: use 'GOST R 25645.166-2004' or 'NRLMSIS 2.1'")
 
     def make(t0, t1):
         return Environment.from_orbit(orbit, t0, t1, density=rho, field=True, step_s=20.0, margin_s=60.0)

@@ -202,3 +202,14 @@ def test_interval_chain_covers_the_span():
     assert all(abs((b[k][1] - b[k + 1][0]) - 800.0) < 1e-9 for k in range(10))
     b = lsq.interval_bounds(0.0, 20000.0, 6200.0, 800.0)
     assert b[-1] == (13800.0, 20000.0) and all(hi - lo == 6200.0 for lo, hi in b)
+
+
+def test_estimator_atmosphere_choice(foton_orbit):
+    t_span = (0.0, 600.0)
+    envs = {}
+    for name in ("GOST R 25645.166-2004", "NRLMSIS 2.1"):
+        envs[name] = lsq.environment_factory({"atmosphere": {"model": name}}, foton_orbit, EPOCH, t_span)(0.0, 600.0)
+    rho_g, rho_m = (envs[n].at(300.0)[2] for n in envs)
+    assert 1e-12 < rho_g < 1e-10 and 1e-12 < rho_m < 1e-10 and rho_g != rho_m
+    with pytest.raises(ValueError, match="atmosphere.model"):
+        lsq.environment_factory({"atmosphere": {"model": "Jacchia"}}, foton_orbit, EPOCH, t_span)
