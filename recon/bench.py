@@ -51,7 +51,7 @@ def main():
 
 
 def _bench_lsq(cfg, env, truth, t_state):
-    """One 6200-s interval of batch LSQ on three sensors at 5–10 s (≈ 2700 vector samples)."""
+    """One 6200-s interval of batch LSQ: three sensors sampled every 5–10 s (≈ 825 times)."""
     from . import lsq
     from . import quaternion as quat
 
