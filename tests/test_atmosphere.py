@@ -85,3 +85,18 @@ def test_f0_column_nearest():
     assert list(gost.f0_column(np.array([60, 80, 90, 112.4, 113, 230, 300]))) == [0, 0, 1, 1, 2, 6, 6]
     with pytest.raises(ValueError):
         gost.f0_column(-5.0)
+
+
+def test_space_weather_outside_the_file_is_a_clear_error():
+    import numpy as np
+    import pytest
+
+    from recon import spaceweather
+
+    with pytest.raises(ValueError, match="no space-weather data"):
+        spaceweather.gost_indices(np.array(["1930-01-01T00:00"], dtype="datetime64[ns]"))
+    with pytest.raises(ValueError, match="no space-weather data"):
+        spaceweather.gost_indices(np.array(["2199-01-01T00:00"], dtype="datetime64[ns]"))
+    # fixed indices need no file at all
+    ind = spaceweather.gost_indices(np.array(["2199-01-01T00:00"], dtype="datetime64[ns]"), {"f107": 70, "f81": 70, "kp": 2})
+    assert float(ind.f107[0]) == 70.0
