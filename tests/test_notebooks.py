@@ -68,5 +68,6 @@ def test_ch1_lsq(tmp_path, short_telemetry):
         assert {"quaternion", "omega", "gamma", "delta", "beta", "mag_bias", "residual", "attitude_sigma"} <= set(ds.data_vars)
         assert (ds.status.values == "ok").all()
         assert float(ds.overlap_rms_angle.max()) < 0.5 * 3.14159 / 180
+    assert (tmp_path / "ch1_lsq_intervals.csv").exists()
     for name in ("ch1_fig1_lsq", "ch1_lsq_residuals", "ch1_lsq_evolution", "ch1_lsq_errors"):
         assert (tmp_path / "figures" / f"{name}.pdf").exists()

@@ -64,6 +64,7 @@ if truth is not None:
     err_a, err_w = validation.per_interval(prod, truth)
     stats["att err RMS [deg]"] = np.rad2deg(err_a).round(3)
     stats["ω err RMS [rad/s]"] = [f"{e:.1e}" for e in err_w]
+stats.to_csv(resolve(out_dir) / "ch1_lsq_intervals.csv", index_label="interval")
 print(stats.head(fig1_intervals).to_string())
 # %%
 n1 = min(fig1_intervals, len(chain.fits))
