@@ -134,6 +134,25 @@ def read_telemetry(path, params: dict | None = None) -> xr.Dataset:
     return out
 
 
+def load_run(telemetry, params, start=None, duration_s=None):
+    """What a chapter notebook starts from: (parameter dict, validated telemetry limited to
+    [t0, t1], t0, t1) with t0 = ``start`` and t1 = t0 + ``duration_s``. Paths resolve against the
+    repository root; ``start`` None is the first magnetometer sample, ``duration_s`` None the
+    rest of the data."""
+    import yaml
+
+    from .paths import resolve
+
+    cfg = yaml.safe_load(resolve(params).read_text())
+    tel = read_telemetry(resolve(telemetry), cfg)
+    t0 = np.datetime64(start, "ns") if start else tel.time_mag.values[0]
+    t1 = t0 + np.timedelta64(int(duration_s * 1e9), "ns") if duration_s else tel.time_mag.values[-1]
+    tel = tel.sel(time_mag=slice(t0, t1))
+    if "time_gyro" in tel.coords:
+        tel = tel.sel(time_gyro=slice(t0, t1))
+    return cfg, tel, t0, t1
+
+
 def read_csv_telemetry(path, *, mag_units="nT", satellite="unknown", tle=None) -> xr.Dataset:
     """Import magnetometer telemetry from CSV.
 

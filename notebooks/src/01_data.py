@@ -12,19 +12,12 @@ duration_s = None
 import numpy as np
 import matplotlib.pyplot as plt
 import xarray as xr
-import yaml
 from recon import io, plots
 from recon.paths import resolve
 
 plots.use_style()
-cfg = yaml.safe_load(resolve(params).read_text())
-tel = io.read_telemetry(resolve(telemetry), cfg)
-t0 = np.datetime64(start) if start else tel.time_mag.values[0]
-t1 = t0 + np.timedelta64(int(duration_s * 1e9), "ns") if duration_s else tel.time_mag.values[-1]
-tel = tel.sel(time_mag=slice(t0, t1))
+cfg, tel, t0, t1 = io.load_run(telemetry, params, start, duration_s)
 has_gyro = "gyro" in tel
-if has_gyro:
-    tel = tel.sel(time_gyro=slice(t0, t1))
 hours = lambda t: (t - t0) / np.timedelta64(1, "h")
 truth_path = resolve(telemetry).with_name("truth.nc")
 truth = xr.open_dataset(truth_path).sel(time=slice(t0, t1)) if truth_path.exists() else None

@@ -23,14 +23,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 import xarray as xr
-import yaml
 from recon import frames, io, lsq, motion, plots, validation
 from recon.epochs import seconds_since
 from recon.paths import resolve
 
 plots.use_style()
-cfg = yaml.safe_load(resolve(params).read_text())
-tel = io.read_telemetry(resolve(telemetry), cfg)
+cfg, tel, _, _ = io.load_run(telemetry, params)  # the chain selects start/duration_s itself
 pair_product = resolve(out_dir) / "magnetometer_pair.nc"
 if sensors is None and pair_product.exists():
     with xr.open_dataset(pair_product) as pp:

@@ -15,16 +15,11 @@ pair = "M3-M4"
 import numpy as np
 import matplotlib.pyplot as plt
 import pandas as pd
-import yaml
 from recon import io, magnetometers as mm, plots
 from recon.paths import resolve
 
 plots.use_style()
-cfg = yaml.safe_load(resolve(params).read_text())
-tel = io.read_telemetry(resolve(telemetry), cfg)
-t0 = np.datetime64(start) if start else tel.time_mag.values[0]
-t1 = t0 + np.timedelta64(int(duration_s * 1e9), "ns") if duration_s else tel.time_mag.values[-1]
-tel = tel.sel(time_mag=slice(t0, t1))
+cfg, tel, _, _ = io.load_run(telemetry, params, start, duration_s)
 window_s = min(float(window_s), float((tel.time_mag.values[-1] - tel.time_mag.values[0]) / np.timedelta64(1, "s")) / 3)
 prod = mm.analyse_all_pairs(tel, cfg, window_s=window_s)
 io.write_product(prod, resolve(out_dir), "magnetometer_pair", params_path=resolve(params), input_path=resolve(telemetry))
