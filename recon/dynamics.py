@@ -37,28 +37,37 @@ NORM_GAIN = 1e-3  # κ [1/s]
 
 
 def skew(a):
-    """[a]× with [a]× b = a × b."""
-    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    """[a]× with [a]× b = a × b, for vectors (..., 3) → (..., 3, 3)."""
+    a = np.asarray(a, dtype=float)
+    out = np.zeros(a.shape + (3,))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -a[..., 2], a[..., 1], -a[..., 0]
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = a[..., 2], -a[..., 1], a[..., 0]
+    return out
 
 
 def xi(q):
-    """4×3 Ξ(q) with q ⊗ (0, w) = Ξ(q) w."""
-    q0, q1, q2, q3 = q
-    return np.array([[-q1, -q2, -q3], [q0, -q3, q2], [q3, q0, -q1], [-q2, q1, q0]])
+    """4×3 Ξ(q) with q ⊗ (0, w) = Ξ(q) w, for quaternions (..., 4) → (..., 4, 3)."""
+    q0, q1, q2, q3 = np.moveaxis(np.asarray(q, dtype=float), -1, 0)
+    rows = [[-q1, -q2, -q3], [q0, -q3, q2], [q3, q0, -q1], [-q2, q1, q0]]
+    return np.stack([np.stack(r, -1) for r in rows], -2)
 
 
 def to_body(q, u):
-    """R(q)ᵀ u for a (possibly non-unit) q, quadratic in q as in the matrix formula."""
-    q0, qv = q[0], q[1:]
-    return (q0 * q0 - qv @ qv) * u + 2.0 * (qv @ u) * qv - 2.0 * q0 * np.cross(qv, u)
+    """R(q)ᵀ u for a (possibly non-unit) q, quadratic in q as in the matrix formula; q (..., 4),
+    u (..., 3). The compiled :func:`_to_body` is the same formula for one vector."""
+    q, u = np.asarray(q, dtype=float), np.asarray(u, dtype=float)
+    q0, qv = q[..., :1], q[..., 1:]
+    return (q0 * q0 - np.sum(qv * qv, -1, keepdims=True)) * u + 2.0 * np.sum(qv * u, -1, keepdims=True) * qv - 2.0 * q0 * np.cross(qv, u)
 
 
 def to_body_jacobian(q, u):
-    """∂(R(q)ᵀ u)/∂q, 3×4."""
-    q0, qv = q[0], q[1:]
-    j = np.empty((3, 4))
-    j[:, 0] = 2.0 * q0 * u - 2.0 * np.cross(qv, u)
-    j[:, 1:] = -2.0 * np.outer(u, qv) + 2.0 * (qv @ u) * np.eye(3) + 2.0 * np.outer(qv, u) + 2.0 * q0 * skew(u)
+    """∂(R(q)ᵀ u)/∂q, (..., 3, 4) (compiled twin: :func:`_to_body_jacobian`)."""
+    q, u = np.asarray(q, dtype=float), np.asarray(u, dtype=float)
+    q0, qv = q[..., 0], q[..., 1:]
+    j = np.empty(np.broadcast_shapes(q.shape[:-1], u.shape[:-1]) + (3, 4))
+    j[..., 0] = 2.0 * q0[..., None] * u - 2.0 * np.cross(qv, u)
+    j[..., 1:] = (-2.0 * u[..., :, None] * qv[..., None, :] + 2.0 * np.sum(qv * u, -1)[..., None, None] * np.eye(3)
+                  + 2.0 * qv[..., :, None] * u[..., None, :] + 2.0 * q0[..., None, None] * skew(u))
     return j
 
 

@@ -166,6 +166,7 @@ class Fit:
     global_stage: bool = False
     message: str = ""
     rejected: np.ndarray = field(default=None, repr=False)  # (n, s) on the interval's samples
+    residual_nT: np.ndarray = field(default=None, repr=False)  # (n, s, 3) h − ĥ − bias on them
 
     @property
     def ok(self):
@@ -184,7 +185,7 @@ class Fit:
         s = self.solution.sensitivity(t_s)[..., self.free]
         q, _ = self.solution.state(t_s)
         # δθ = 2 Ξ(q)ᵀ δq maps a quaternion perturbation to a body-frame rotation
-        xi_t = np.swapaxes(_xi(q), -1, -2)
+        xi_t = np.swapaxes(dynamics.xi(q), -1, -2)
         sa = 2.0 * np.einsum("...ij,...jk->...ik", xi_t, s[..., 0:4, :])
         sw = s[..., 4:7, :]
         pa = np.einsum("...ik,kl,...jl->...ij", sa, self.covariance, sa)
@@ -192,43 +193,16 @@ class Fit:
         return np.sqrt(np.diagonal(pa, axis1=-2, axis2=-1)), np.sqrt(np.diagonal(pw, axis1=-2, axis2=-1))
 
 
-def _xi(q):
-    q0, q1, q2, q3 = np.moveaxis(np.asarray(q), -1, 0)
-    rows = [[-q1, -q2, -q3], [q0, -q3, q2], [q3, q0, -q1], [-q2, q1, q0]]
-    return np.stack([np.stack(r, -1) for r in rows], -2)
-
-
 # ------------------------------------------------------------------------ measurement model
-def to_body(q, u):
-    """R(q)ᵀ u for arrays of (possibly non-unit) q (..., 4) and u (..., 3) — the quadratic form
-    whose derivative :func:`to_body_jacobian` is."""
-    q0, qv = q[..., :1], q[..., 1:]
-    return (q0 * q0 - np.sum(qv * qv, -1, keepdims=True)) * u + 2.0 * np.sum(qv * u, -1, keepdims=True) * qv - 2.0 * q0 * np.cross(qv, u)
-
-
-def to_body_jacobian(q, u):
-    """∂(R(q)ᵀ u)/∂q, (..., 3, 4), vectorised form of :func:`recon.dynamics.to_body_jacobian`."""
-    q0, qv = q[..., 0], q[..., 1:]
-    j = np.empty(q.shape[:-1] + (3, 4))
-    j[..., 0] = 2.0 * q0[..., None] * u - 2.0 * np.cross(qv, u)
-    eye = np.eye(3)
-    ux = np.zeros(u.shape[:-1] + (3, 3))
-    ux[..., 0, 1], ux[..., 0, 2], ux[..., 1, 2] = -u[..., 2], u[..., 1], -u[..., 0]
-    ux[..., 1, 0], ux[..., 2, 0], ux[..., 2, 1] = u[..., 2], -u[..., 1], u[..., 0]
-    j[..., 1:] = (-2.0 * u[..., :, None] * qv[..., None, :] + 2.0 * np.sum(qv * u, -1)[..., None, None] * eye
-                  + 2.0 * qv[..., :, None] * u[..., None, :] + 2.0 * q0[..., None, None] * ux)
-    return j
-
-
 def model_field(model: Model, solution, env, t_s, jacobian=False):
     """ĥ (n, s, 3) [nT] in each sensor's frame at t_s; with ``jacobian`` also ∂ĥ/∂z (n, s, 3, 18)."""
     q, _ = solution.state(t_s)
     b_g = env.at(t_s)[3]
-    b_body = to_body(q, b_g)
+    b_body = dynamics.to_body(q, b_g)
     h = np.einsum("sji,nj->nsi", model.mounts, b_body)
     if not jacobian:
         return h
-    jb = np.einsum("nij,njk->nik", to_body_jacobian(q, b_g), solution.sensitivity(t_s)[:, 0:4, :])
+    jb = np.einsum("nij,njk->nik", dynamics.to_body_jacobian(q, b_g), solution.sensitivity(t_s)[:, 0:4, :])
     return h, np.einsum("sji,njk->nsik", model.mounts, jb)
 
 
@@ -397,7 +371,7 @@ def _finish(model, meas, guess, sol, t1, r, jr, bias, res, valid, free, phi, it,
         if valid[:, s].any():
             rms[s] = np.sqrt(np.mean(res[valid[:, s], s] ** 2, axis=0))
     return Fit(guess.t0, t1, status, guess, sol, bias, cov, free.copy(), s2, phi, rms, int(valid.sum()),
-               int(meas.rejected.sum()), it, cond, maxcorr, rejected=meas.rejected.copy())
+               int(meas.rejected.sum()), it, cond, maxcorr, rejected=meas.rejected.copy(), residual_nT=res)
 
 
 def fit_interval(model: Model, env, meas: Measurements, guess: Guess, t1, settings=None, lm=True):
@@ -411,10 +385,8 @@ def fit_interval(model: Model, env, meas: Measurements, guess: Guess, t1, settin
     for _ in range(settings.max_rejection_rounds):
         if fit.status not in (STATUS_OK, STATUS_NOT_CONVERGED) or fit.solution is None:
             break
-        h = model_field(model, fit.solution, env, meas.t_s)
-        e = meas.h_nT - h - fit.bias_nT[None]
         with np.errstate(invalid="ignore"):
-            bad = np.any(np.abs(e) > settings.reject_sigma * fit.rms_nT[None], axis=-1)
+            bad = np.any(np.abs(fit.residual_nT) > settings.reject_sigma * fit.rms_nT[None], axis=-1)
         bad &= np.all(np.isfinite(meas.h_nT), axis=-1)
         new = meas.rejected | bad
         if np.array_equal(new, meas.rejected):
@@ -440,10 +412,7 @@ def _exp_rotation(w, tau):
     phi = w[:, None, :] * tau[None, :, None]
     ang = np.linalg.norm(phi, axis=-1)
     safe = np.where(ang > 1e-12, ang, 1.0)
-    k = phi / safe[..., None]
-    kx = np.zeros(phi.shape + (3,))
-    kx[..., 0, 1], kx[..., 0, 2], kx[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
-    kx[..., 1, 0], kx[..., 2, 0], kx[..., 2, 1] = k[..., 2], -k[..., 1], k[..., 0]
+    kx = dynamics.skew(phi / safe[..., None])
     s, c = np.sin(ang)[..., None, None], (1.0 - np.cos(ang))[..., None, None]
     return np.eye(3) + s * kx + c * (kx @ kx)
 
@@ -524,10 +493,7 @@ def kinematic_candidates(model: Model, env, meas: Measurements, t0, window_s=300
     # rate from the rotation of the field vector: [b]× ω = ḃ − Gᵀ Ḣ, the last term ignored here
     bdot = _field_derivative(tau, b_body)
     ok = np.all(np.isfinite(bdot), 1)
-    bx = np.zeros((ok.sum(), 3, 3))
-    bb = b_body[ok]
-    bx[:, 0, 1], bx[:, 0, 2], bx[:, 1, 2] = -bb[:, 2], bb[:, 1], -bb[:, 0]
-    bx[:, 1, 0], bx[:, 2, 0], bx[:, 2, 1] = bb[:, 2], -bb[:, 1], bb[:, 0]
+    bx = dynamics.skew(b_body[ok])
     w_est = np.linalg.lstsq(bx.reshape(-1, 3), bdot[ok].ravel(), rcond=1e-6)[0] if ok.sum() >= 3 else np.zeros(3)
     step = np.deg2rad(0.06)
     g = np.arange(-4, 5) * step
@@ -671,7 +637,7 @@ class Chain:
     bounds: list
     meas: Measurements  # all samples of the segment, sensors as in ``model``
     orbit: object
-    env_factory: object = field(repr=False, default=None)
+    envs: list = field(repr=False, default=None)  # the environment of each interval
 
 
 def _tel_measurements(tel, model: Model, epoch):
@@ -756,11 +722,12 @@ def reconstruct(tel, cfg: dict, *, start=None, duration_s=None, sensors=None, in
     orbit = telemetry_orbit(tel, epoch)
     make_env = environment_factory(cfg, orbit, epoch, (t_first - 60.0, t_last + 60.0))
     bounds = interval_bounds(t_first, t_last, interval_s, overlap_s)
-    fits = []
+    fits, envs = [], []
     prev = None
     for k, (a, b) in enumerate(bounds):
         meas = meas_all.window(a, b)
         env = make_env(a, b)
+        envs.append(env)
         fit = None
         if prev is not None and prev.ok and not global_every_interval:
             q, w = prev.solution.state(a)
@@ -780,7 +747,7 @@ def reconstruct(tel, cfg: dict, *, start=None, duration_s=None, sensors=None, in
         prev = fit
         if progress is not None:
             progress(k, len(bounds), fit)
-    return Chain(epoch, model, fits, bounds, meas_all, orbit, make_env)
+    return Chain(epoch, model, fits, bounds, meas_all, orbit, envs)
 
 
 def overlap_mismatch(fa: Fit, fb: Fit, step_s=10.0):
@@ -856,9 +823,8 @@ def product(chain: Chain, tel, *, step_s=10.0):
         m = in_seg & (own == k)
         if not m.any() or not fit.ok:
             continue
-        env = chain.env_factory(fit.t0, fit.t1)
         tk = np.clip(tm_all[m], fit.t0, fit.t1)
-        h = model_field(model, fit.solution, env, tk)
+        h = model_field(model, fit.solution, chain.envs[k], tk)
         raw = np.asarray(tel["mag"].values[m][:, idx, :], float)
         residual[np.ix_(np.flatnonzero(m), idx)] = raw - h - fit.bias_nT[None]
         # the fit's rejection flags are on its own samples; map them by time
@@ -867,8 +833,7 @@ def product(chain: Chain, tel, *, step_s=10.0):
         pos = np.clip(pos, 0, max(sub.sum() - 1, 0))
         if fit.rejected is not None and len(fit.rejected):
             rejected[np.ix_(np.flatnonzero(m), idx)] = fit.rejected[pos].astype(np.int8)
-    n_samp = int(round((chain.bounds[0][1] - chain.bounds[0][0]) / step_s)) + 1
-    n_samp = max(n_samp, max(int(round((b - a) / step_s)) + 1 for a, b in chain.bounds))
+    n_samp = max(int(round((b - a) / step_s)) + 1 for a, b in chain.bounds)
     t_int = np.full((n_i, n_samp), np.nan)
     q_int = np.full((n_i, n_samp, 4), np.nan)
     w_int = np.full((n_i, n_samp, 3), np.nan)

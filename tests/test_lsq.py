@@ -68,12 +68,17 @@ def _near_truth(sc, model, rng, angle_deg=2.0, rate_deg_s=0.01):
     return lsq.Guess(0.0, q, sc.w0 + np.deg2rad(rate_deg_s) * rng.normal(size=3), model.theta_prior.copy())
 
 
-def test_vectorised_rotation_jacobian_matches_dynamics():
+def test_vectorised_rotation_and_jacobian_equal_the_compiled_kernels():
+    """The array forms used by the measurement model equal the compiled ones of the dynamics."""
     rng = np.random.default_rng(0)
     q, u = rng.normal(size=(5, 4)), rng.normal(size=(5, 3))
+    body, jac, xi = dynamics.to_body(q, u), dynamics.to_body_jacobian(q, u), dynamics.xi(q)
+    assert body.shape == (5, 3) and jac.shape == (5, 3, 4) and xi.shape == (5, 4, 3)
     for i in range(5):
-        assert np.allclose(lsq.to_body(q[i], u[i]), dynamics.to_body(q[i], u[i]), atol=1e-12)
-        assert np.allclose(lsq.to_body_jacobian(q[i:i + 1], u[i:i + 1])[0], dynamics.to_body_jacobian(q[i], u[i]), atol=1e-12)
+        assert np.allclose(body[i], dynamics._to_body(q[i], u[i]), atol=1e-12)
+        assert np.allclose(jac[i], dynamics._to_body_jacobian(q[i], u[i]), atol=1e-12)
+        assert np.allclose(xi[i] @ u[i], quat.multiply(q[i], np.concatenate([[0.0], u[i]])), atol=1e-12)
+        assert np.allclose(dynamics.skew(u[i]) @ q[i, 1:], np.cross(u[i], q[i, 1:]), atol=1e-12)
 
 
 def test_selected_sensitivity_columns_equal_the_full_ones(scenario):
