@@ -25,7 +25,7 @@ OUT       ?= reports
 KERNEL    := recon
 NOTEBOOKS := 00_models 01_data ch3_magnetometers ch1_lsq  # ch3 first: ch1 takes its recommended sensors
 
-.PHONY: help setup test test-all lint data reports bench clean
+.PHONY: help setup test test-all lint notebooks data reports bench clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-10s %s\n",$$1,$$2}'
@@ -46,7 +46,10 @@ test-all: $(STAMP) ## run every test, slow accuracy runs included
 	$(PY) -m pytest -q -p no:cacheprovider -m "slow or not slow"
 
 lint: $(STAMP) ## ruff
-	$(VENV)/bin/ruff check recon tests
+	$(VENV)/bin/ruff check recon tests tools notebooks/src
+
+notebooks: $(STAMP) ## rebuild notebooks/*.ipynb from notebooks/src/*.py (jupytext)
+	$(PY) tools/sync_notebooks.py
 
 data: $(STAMP) ## (re)generate the simulated data sets that are missing
 	$(PY) -m recon.simulate --all --missing-only

@@ -1,7 +1,12 @@
 """Physical constants used throughout (SI units)."""
 
+import numpy as np
+
 #: Earth rotation rate about Y3 of the Greenwich frame [rad/s] (CONVENTIONS).
 OMEGA_EARTH = 7.2921158553e-5
+#: ω_E e3, the Earth rotation vector in the Greenwich frame [rad/s] — the one copy every module uses.
+OMEGA_EARTH_VECTOR = np.array([0.0, 0.0, OMEGA_EARTH])
+OMEGA_EARTH_VECTOR.setflags(write=False)
 #: Gravitational parameter of the Earth, EGM2008 [m^3/s^2].
 GM_EARTH = 3.986004415e14
 #: Reference radius of EGM2008 [m].

@@ -25,24 +25,20 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from .constants import GM_EARTH, OMEGA_EARTH
+from .constants import GM_EARTH, OMEGA_EARTH_VECTOR
+from .quaternion import skew
 
 N_STATE = 7
 N_PARAM = 12
 PARAM_NAMES = ("aero_p1", "aero_p2", "aero_p3", "gyro_k1", "gyro_k2", "gyro_k3", "dipole_m1", "dipole_m2", "dipole_m3",
                "torque_m1", "torque_m2", "torque_m3")
 PARAM_UNITS = ("m3",) * 3 + ("kg m2 s-1",) * 3 + ("A m2",) * 3 + ("N m",) * 3
-_WE = np.array([0.0, 0.0, OMEGA_EARTH])
+#: Blocks of θ (the compiled kernel indexes them with these same bounds).
+THETA_AERO = slice(0, 3)      # p = ½ C_D S c [m³]
+THETA_GYRO = slice(3, 6)      # gyrostatic moment k [kg m² s⁻¹]
+THETA_DIPOLE = slice(6, 9)    # own magnetic dipole m [A m²]
+THETA_TORQUE = slice(9, 12)   # constant body torque M0 [N m]
 NORM_GAIN = 1e-3  # κ [1/s]
-
-
-def skew(a):
-    """[a]× with [a]× b = a × b, for vectors (..., 3) → (..., 3, 3)."""
-    a = np.asarray(a, dtype=float)
-    out = np.zeros(a.shape + (3,))
-    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -a[..., 2], a[..., 1], -a[..., 0]
-    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = a[..., 2], -a[..., 1], a[..., 0]
-    return out
 
 
 def xi(q):
@@ -178,9 +174,9 @@ def _rhs_core(y, theta, inertia, r_g, v_g, rho, b_g, gm, gg, aero, gyro, mag, co
         if jacobian:
             dm_dq += _skew(m) @ _to_body_jacobian(q, b_t)
             dm_dth[:, 6:9] = -_skew(bb)
-    h = inertia * w + (k if gyro else np.zeros(3))
-    wdot = (torque - _cross(w, h)) / inertia
-    we = np.array([0.0, 0.0, OMEGA_EARTH])
+    momentum = inertia * w + (k if gyro else np.zeros(3))  # I ω + k, body axes
+    wdot = (torque - _cross(w, momentum)) / inertia
+    we = OMEGA_EARTH_VECTOR
     w_rel = w - _to_body(q, we)
     norm_err = 1.0 - q @ q
     x = np.array([[-q[1], -q[2], -q[3]], [q[0], -q[3], q[2]], [q[3], q[0], -q[1]], [-q[2], q[1], q[0]]])
@@ -198,7 +194,7 @@ def _rhs_core(y, theta, inertia, r_g, v_g, rho, b_g, gm, gg, aero, gyro, mag, co
     a[0:4, 4:7] = 0.5 * x
     for i in range(3):
         a[4 + i, 0:4] = dm_dq[i] / inertia[i]
-    hx = _skew(h)
+    hx = _skew(momentum)
     wx = _skew(w)
     for i in range(3):
         for j in range(3):

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import quaternion as quat
-from .constants import OMEGA_EARTH, WGS84_A, WGS84_F
+from .constants import OMEGA_EARTH, OMEGA_EARTH_VECTOR, WGS84_A, WGS84_F
 from .epochs import julian_date
 
 _E3 = np.array([0.0, 0.0, 1.0])
@@ -44,18 +44,18 @@ def gmst(times) -> np.ndarray:
     return np.mod(sec * (2.0 * np.pi / 86400.0), 2.0 * np.pi)
 
 
-def inertial_to_greenwich(r_inertial, v_inertial, theta):
-    """Position/velocity in the Greenwich frame from an inertial frame at sidereal angle θ."""
-    rt = np.swapaxes(rot3(np.asarray(theta, dtype=float)), -1, -2)
+def inertial_to_greenwich(r_inertial, v_inertial, sidereal_angle_rad):
+    """Position/velocity in the Greenwich frame from an inertial frame at sidereal angle S."""
+    rt = np.swapaxes(rot3(np.asarray(sidereal_angle_rad, dtype=float)), -1, -2)
     r_g = np.einsum("...ij,...j->...i", rt, r_inertial)
-    v_g = np.einsum("...ij,...j->...i", rt, v_inertial) - np.cross(OMEGA_EARTH * _E3, r_g)
+    v_g = np.einsum("...ij,...j->...i", rt, v_inertial) - np.cross(OMEGA_EARTH_VECTOR, r_g)
     return r_g, v_g
 
 
-def greenwich_to_inertial(r_greenwich, v_greenwich, theta):
+def greenwich_to_inertial(r_greenwich, v_greenwich, sidereal_angle_rad):
     """Inverse of :func:`inertial_to_greenwich`."""
-    r3 = rot3(np.asarray(theta, dtype=float))
-    v_in_g = v_greenwich + np.cross(OMEGA_EARTH * _E3, r_greenwich)
+    r3 = rot3(np.asarray(sidereal_angle_rad, dtype=float))
+    v_in_g = v_greenwich + np.cross(OMEGA_EARTH_VECTOR, r_greenwich)
     return np.einsum("...ij,...j->...i", r3, r_greenwich), np.einsum("...ij,...j->...i", r3, v_in_g)
 
 
@@ -69,7 +69,7 @@ def teme_to_greenwich(r_teme, v_teme, times):
 
 def inertial_velocity_greenwich(r_greenwich, v_greenwich):
     """Inertial velocity with components in the Greenwich frame: v + ω_E × r."""
-    return np.asarray(v_greenwich) + np.cross(OMEGA_EARTH * _E3, r_greenwich)
+    return np.asarray(v_greenwich) + np.cross(OMEGA_EARTH_VECTOR, r_greenwich)
 
 
 def geodetic_from_greenwich(r_greenwich):

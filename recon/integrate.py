@@ -24,6 +24,11 @@ from . import quaternion as quat
 
 N_Z = 6 + dynamics.N_PARAM
 Z_NAMES = ("dphi1", "dphi2", "dphi3", "omega1", "omega2", "omega3") + dynamics.PARAM_NAMES
+Z_UNITS = ("rad",) * 3 + ("rad s-1",) * 3 + dynamics.PARAM_UNITS
+#: Layout of z: the attitude increment δφ, the initial rate ω0 and the torque parameters θ.
+Z_ATTITUDE = slice(0, 3)
+Z_OMEGA = slice(3, 6)
+Z_THETA = slice(6, N_Z)
 
 
 @dataclass
@@ -68,8 +73,8 @@ class AttitudeSolution:
 def initial_sensitivity(q_ref):
     """S(t0) for q(t0) = q_ref ⊗ exp(δφ/2), ω(t0) = ω0."""
     s = np.zeros((dynamics.N_STATE, N_Z))
-    s[0:4, 0:3] = 0.5 * dynamics.xi(q_ref)
-    s[4:7, 3:6] = np.eye(3)
+    s[0:4, Z_ATTITUDE] = 0.5 * dynamics.xi(q_ref)
+    s[4:7, Z_OMEGA] = np.eye(3)
     return s
 
 

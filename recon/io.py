@@ -67,8 +67,9 @@ def _check_values(da, name):
         raise TelemetryError(f"'{name}' contains infinite values (use NaN for missing samples)")
 
 
-def validate_telemetry(ds: xr.Dataset, params: dict | None = None) -> xr.Dataset:
-    """Validated copy of a telemetry dataset in canonical units (nT, rad/s, m, m/s)."""
+def validate_telemetry(ds: xr.Dataset, params=None) -> xr.Dataset:
+    """Validated copy of a telemetry dataset in canonical units (nT, rad/s, m, m/s); with
+    ``params`` (a parameter file), its sensor ids are checked against the file's magnetometers."""
     if "mag" not in ds:
         raise TelemetryError("variable 'mag' (time_mag, sensor, axis) is missing")
     mag = ds["mag"]
@@ -84,7 +85,9 @@ def validate_telemetry(ds: xr.Dataset, params: dict | None = None) -> xr.Dataset
         raise TelemetryError("'mag' holds no valid sample (all NaN)")
     sensors = [str(s) for s in ds["sensor"].values]
     if params is not None:
-        known = set((params.get("magnetometers") or {}).keys())
+        from .params import load_params
+
+        known = set(load_params(params).magnetometers)
         unknown = [s for s in sensors if s not in known]
         if unknown:
             raise TelemetryError(f"sensor ids {unknown} in 'sensor' are not in the parameter file's magnetometers {sorted(known)}")
@@ -116,7 +119,7 @@ def validate_telemetry(ds: xr.Dataset, params: dict | None = None) -> xr.Dataset
     return out
 
 
-def read_telemetry(path, params: dict | None = None) -> xr.Dataset:
+def read_telemetry(path, params=None) -> xr.Dataset:
     """Open, validate and load a telemetry file (see :func:`validate_telemetry`)."""
     path = Path(path)
     if not path.exists():
@@ -135,16 +138,17 @@ def read_telemetry(path, params: dict | None = None) -> xr.Dataset:
 
 
 def load_run(telemetry, params, start=None, duration_s=None):
-    """What a chapter notebook starts from: (parameter dict, validated telemetry limited to
+    """What a chapter notebook starts from: (parameters, validated telemetry limited to
     [t0, t1], t0, t1) with t0 = ``start`` and t1 = t0 + ``duration_s``. Paths resolve against the
     repository root; ``start`` None is the first magnetometer sample, ``duration_s`` None the
     rest of the data."""
-    import yaml
-
+    from .params import load_params
     from .paths import resolve
 
-    cfg = yaml.safe_load(resolve(params).read_text())
+    cfg = load_params(resolve(params) if isinstance(params, (str, Path)) else params)
     tel = read_telemetry(resolve(telemetry), cfg)
+    if duration_s is not None and not float(duration_s) > 0:
+        raise ValueError(f"duration_s must be positive (or None for all the data), got {duration_s}")
     t0 = np.datetime64(start, "ns") if start else tel.time_mag.values[0]
     t1 = t0 + np.timedelta64(int(duration_s * 1e9), "ns") if duration_s else tel.time_mag.values[-1]
     tel = tel.sel(time_mag=slice(t0, t1))

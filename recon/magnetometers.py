@@ -22,6 +22,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import quaternion as quat
+from .estimation.first_stage import attitude_independent_bias, wahba_rotation
+from .estimation.status import Status
+
+__all__ = ["PairFit", "align", "fit_pair", "resample", "rotation_angle_deg", "intervals", "attitude_independent_bias", "screen",
+           "analyse_all_pairs"]
 
 
 @dataclass
@@ -34,7 +39,7 @@ class PairFit:
     singular_values_nT: np.ndarray  # of the centred sensor-2 data (√N-scaled RMS spread)
     n_used: int
     n_rejected: int
-    status: str                     # "ok" | "unobservable" | "too_few_samples"
+    status: Status                  # OK | UNOBSERVABLE | TOO_FEW_SAMPLES | NO_DATA
 
 
 def _nan_fit(status, sv=None, n_used=0, n_rej=0):
@@ -48,10 +53,7 @@ def align(h, big_h, with_bias=True):
     ``with_bias=False`` is the classical bias-free solution (Δ = 0, no centring).
     """
     hm, gm = (h.mean(0), big_h.mean(0)) if with_bias else (np.zeros(3), np.zeros(3))
-    m = (h - hm).T @ (big_h - gm)
-    u, _, vt = np.linalg.svd(m)
-    d = np.sign(np.linalg.det(u @ vt))
-    b = u @ np.diag([1.0, 1.0, d]) @ vt
+    b, _ = wahba_rotation((h - hm).T @ (big_h - gm))
     return b, hm - b @ gm
 
 
@@ -64,7 +66,7 @@ def fit_pair(h, big_h, *, reject_sigma=4.0, min_samples=30, min_singular_ratio=0
     ok = np.all(np.isfinite(h), 1) & np.all(np.isfinite(big_h), 1)
     n_valid = int(ok.sum())
     if n_valid < min_samples:
-        return _nan_fit("too_few_samples", n_used=n_valid)
+        return _nan_fit(Status.TOO_FEW_SAMPLES, n_used=n_valid)
     use = ok.copy()
     for _ in range(max_iter):
         b, delta = align(h[use], big_h[use])
@@ -79,7 +81,7 @@ def fit_pair(h, big_h, *, reject_sigma=4.0, min_samples=30, min_singular_ratio=0
     sv = np.linalg.svd(gc, compute_uv=False) / np.sqrt(use.sum())
     n = int(use.sum())
     if sv[1] < min_singular_ratio * np.sqrt(np.mean(np.sum(big_h[use] ** 2, 1))):
-        return _nan_fit("unobservable", sv, n, n_valid - n)
+        return _nan_fit(Status.UNOBSERVABLE, sv, n, n_valid - n)
     b, delta = align(h[use], big_h[use])
     e = h[use] - delta - big_h[use] @ b.T
     s2 = np.sum(e**2) / max(3 * n - 6, 1)
@@ -90,7 +92,7 @@ def fit_pair(h, big_h, *, reject_sigma=4.0, min_samples=30, min_singular_ratio=0
     sk = np.array([[0, -ym[2], ym[1]], [ym[2], 0, -ym[0]], [-ym[1], ym[0], 0]])
     cov_delta = s2 / n * np.eye(3) + sk @ cov_phi @ sk.T
     return PairFit(b, delta, float(np.sqrt(np.mean(np.sum(e**2, 1)))), float(np.sqrt(np.linalg.eigvalsh(cov_phi).max())),
-                   np.sqrt(np.diag(cov_delta)), sv, n, n_valid - n, "ok")
+                   np.sqrt(np.diag(cov_delta)), sv, n, n_valid - n, Status.OK)
 
 
 def resample(t_from, values, t_to, max_gap_s=30.0):
@@ -122,27 +124,6 @@ def intervals(t_s, window_s, *, kind="thirds"):
     return [(a, min(a + window_s, t1)) for a in edges if min(a + window_s, t1) - a > 0.5 * window_s]
 
 
-def attitude_independent_bias(h, field_magnitude, *, reject_sigma=4.0):
-    """Second opinion against the model field: fit a bias b with |h − b| ≈ |B_model| (needs no
-    attitude); returns (b, RMS of |h − b| − |B_model|, samples used)."""
-    from scipy.optimize import least_squares
-
-    ok = np.all(np.isfinite(h), 1) & np.isfinite(field_magnitude)
-    use = ok.copy()
-    b = np.zeros(3)
-    for _ in range(5):
-        hu, fu = h[use], field_magnitude[use]
-        res = least_squares(lambda x, hu=hu, fu=fu: np.linalg.norm(hu - x, axis=1) - fu, b)
-        b = res.x
-        r = np.linalg.norm(h - b, axis=1) - field_magnitude
-        s = np.sqrt(np.mean(r[use] ** 2))
-        new = ok & (np.abs(r) <= reject_sigma * s)
-        if np.array_equal(new, use):
-            break
-        use = new
-    return b, float(np.sqrt(np.mean(r[use] ** 2))), int(use.sum())
-
-
 def screen(pair_rms, pairs, sensors, noise_nT, magnitude_rms=None, *, model_error_nT=150.0, factor=1.5):
     """Flag sensors inconsistent with the others.
 
@@ -169,20 +150,23 @@ def screen(pair_rms, pairs, sensors, noise_nT, magnitude_rms=None, *, model_erro
     return flags, reasons
 
 
-def analyse_all_pairs(tel, cfg: dict, *, window_s=None, sliding=False, magnitude_check=True):
+def analyse_all_pairs(tel, params, *, window_s=None, sliding=False, magnitude_check=True):
     """All pairs of the telemetry's sensors: whole-span and interval-wise fits, and screening.
 
-    Returns the ``magnetometer_pair`` product (xarray Dataset, CONVENTIONS names).
+    ``params`` is the parameter file (path or :class:`recon.params.SatelliteParams`). Returns the
+    ``magnetometer_pair`` product (xarray Dataset, CONVENTIONS names).
     """
     import itertools
 
     import xarray as xr
 
     from .epochs import seconds_since
+    from .params import load_params
 
-    settings = (cfg.get("methods") or {}).get("magnetometer_pair", {})
-    window_s = float(window_s or settings.get("window_s", 10800.0))
-    min_ratio = float(settings.get("min_singular_ratio", 0.1))
+    params = load_params(params)
+    settings = params.methods.magnetometer_pair
+    window_s = float(window_s or settings.window_s)
+    min_ratio = float(settings.min_singular_ratio)
     sensors = [str(s) for s in tel["sensor"].values]
     if len(sensors) < 2:
         raise ValueError("the magnetometer check needs at least two sensors")
@@ -209,7 +193,7 @@ def analyse_all_pairs(tel, cfg: dict, *, window_s=None, sliding=False, magnitude
             m = (t >= lo) & (t <= hi)
             f = fit_pair(mag[m, a], mag[m, b], min_singular_ratio=min_ratio)
             rot_i[k, j], dlt_i[k, j], rms_i[k, j], sig_i[k, j] = f.rotation, f.bias_difference_nT, f.residual_rms_nT, f.rotation_sigma_rad
-            dsig_i[k, j], sv_i[k, j], rej_i[k, j], status_i[k, j] = f.bias_sigma_nT, f.singular_values_nT, f.n_rejected, f.status
+            dsig_i[k, j], sv_i[k, j], rej_i[k, j], status_i[k, j] = f.bias_sigma_nT, f.singular_values_nT, f.n_rejected, str(f.status)
         # whole-span estimate: the median-RMS interval's fit is not enough for a drifting sensor;
         # fit all samples of the analysed intervals together
         m = np.zeros(len(t), bool)
@@ -217,7 +201,7 @@ def analyse_all_pairs(tel, cfg: dict, *, window_s=None, sliding=False, magnitude
             m |= (t >= lo) & (t <= hi)
         f = fit_pair(mag[m, a], mag[m, b], min_singular_ratio=min_ratio)
         rot[k], dlt[k], rms[k] = f.rotation, f.bias_difference_nT, f.residual_rms_nT
-    noise = {s: float(cfg["magnetometers"].get(s, {}).get("noise_nT", 200.0)) for s in sensors}
+    noise = {s: float(params.magnetometers[s].noise_nT) for s in sensors}
     mag_rms = None
     mag_bias = np.full((len(sensors), 3), np.nan)
     if magnitude_check and "position" in tel:

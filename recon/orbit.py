@@ -22,11 +22,10 @@ from scipy.integrate import solve_ivp
 from scipy.interpolate import CubicHermiteSpline
 
 from . import geopotential
-from .constants import OMEGA_EARTH
+from .constants import OMEGA_EARTH_VECTOR
 from .epochs import as_datetime64, at_seconds, seconds_since
 from .frames import teme_to_greenwich
 
-_W = np.array([0.0, 0.0, OMEGA_EARTH])
 
 DensityFunction = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """(r_greenwich_m (..., 3), times datetime64 (...)) -> density kg/m³."""
@@ -54,7 +53,7 @@ class Drag:
 def acceleration_greenwich(t_s, r, v, epoch, field: geopotential.GravityField, drag: Drag | None):
     """Acceleration r̈ in the Greenwich frame [m/s²] (rotating-frame terms included)."""
     a = geopotential._accel(r, field.c, field.s, field.gm, field.radius, field.degree)
-    a = a - 2.0 * np.cross(_W, v) - np.cross(_W, np.cross(_W, r))
+    a = a - 2.0 * np.cross(OMEGA_EARTH_VECTOR, v) - np.cross(OMEGA_EARTH_VECTOR, np.cross(OMEGA_EARTH_VECTOR, r))
     if drag is not None and drag.ballistic_m2_kg:
         rho = drag.density(r, at_seconds(t_s, epoch))
         a = a - 0.5 * drag.ballistic_m2_kg * float(rho) * np.linalg.norm(v) * v

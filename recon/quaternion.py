@@ -152,3 +152,36 @@ def omega_matrix(w):
         ],
         axis=-2,
     )
+
+
+def right_jacobian(phi):
+    """Right Jacobian J_r(φ) of the rotation-vector map: exp((φ + ε)/2) ≈ exp(φ/2) ⊗ exp(J_r(φ) ε / 2)
+    to first order in ε, for φ (..., 3) [rad]; J_r = I − (1 − cos θ)/θ² [φ]× + (θ − sin θ)/θ³ [φ]×², θ = |φ|."""
+    phi = np.asarray(phi, dtype=float)
+    th = np.linalg.norm(phi, axis=-1)[..., None, None]
+    small = th < 1e-6
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(ths)) / ths**2)
+    b = np.where(small, 1.0 / 6.0 - th**2 / 120.0, (ths - np.sin(ths)) / ths**3)
+    k = skew(phi)
+    return np.eye(3) - a * k + b * (k @ k)
+
+
+def right_jacobian_inverse(phi):
+    """J_r(φ)⁻¹ = I + ½ [φ]× + (1/θ² − (1 + cos θ)/(2 θ sin θ)) [φ]×² (θ = |φ| < π)."""
+    phi = np.asarray(phi, dtype=float)
+    th = np.linalg.norm(phi, axis=-1)[..., None, None]
+    small = th < 1e-6
+    ths = np.where(small, 1.0, th)
+    c = np.where(small, 1.0 / 12.0 + th**2 / 720.0, 1.0 / ths**2 - (1.0 + np.cos(ths)) / (2.0 * ths * np.sin(ths)))
+    k = skew(phi)
+    return np.eye(3) + 0.5 * k + c * (k @ k)
+
+
+def skew(a):
+    """[a]× with [a]× b = a × b, for vectors (..., 3) → (..., 3, 3)."""
+    a = np.asarray(a, dtype=float)
+    out = np.zeros(a.shape + (3,))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -a[..., 2], a[..., 1], -a[..., 0]
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = a[..., 2], -a[..., 1], a[..., 0]
+    return out

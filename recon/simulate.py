@@ -9,6 +9,9 @@ sample step, telemetry gaps, dropouts and spikes; one or two sensors disturbed b
 currents (a slowly varying offset that switches on and off); a rate sensor with bias and noise,
 continuous or in daily sessions. Deterministic: the same seed gives the same bytes.
 
+The truth is the ``simulation:`` section of a parameter file (:class:`recon.params.Simulation`);
+the sensors' nominal mountings and noise are the estimator's keys (``magnetometers``, ``gyro``).
+
 Command line: ``python -m recon.simulate --all [--missing-only]`` writes ``data/<flight>/``.
 """
 
@@ -20,7 +23,6 @@ from pathlib import Path
 
 import numpy as np
 import xarray as xr
-import yaml
 
 from . import dynamics, frames, geomagnetic, geopotential, msis, orbit
 from . import quaternion as quat
@@ -28,6 +30,7 @@ from .environment import Environment
 from .epochs import as_datetime64, at_seconds
 from .integrate import integrate_attitude
 from .io import compression, write_atomic
+from .params import ParameterError, SatelliteParams, SimGaps, Simulation, load_params
 from .paths import resolve
 
 FLIGHTS = {"foton_m3": "params/foton_m3.yaml", "foton_m2": "params/foton_m2.yaml", "foton_12": "params/foton_12.yaml"}
@@ -53,13 +56,13 @@ class Truth:
         return quat.rotate_inverse(q, geomagnetic.igrf_greenwich(r, at_seconds(t_s, self.epoch)))
 
 
-def _sample_times(rng, duration_s, step, gaps):
+def _sample_times(rng, duration_s, step, gaps: SimGaps):
     t = np.cumsum(rng.uniform(step[0], step[1], size=int(duration_s / step[0]) + 10))
     t = t[t < duration_s]
     keep = np.ones(len(t), bool)
-    n_gaps = rng.poisson(gaps["per_day"] * duration_s / 86400.0)
+    n_gaps = rng.poisson(gaps.per_day * duration_s / 86400.0)
     for start in rng.uniform(0, duration_s, n_gaps):
-        keep &= ~((t >= start) & (t < start + rng.uniform(*gaps["length_s"])))
+        keep &= ~((t >= start) & (t < start + rng.uniform(*gaps.length_s)))
     return np.round(t[keep], 3)  # telemetry time stamps to the millisecond
 
 
@@ -78,37 +81,60 @@ def _switching_offset(rng, t, amp_nT, period_s):
     return out
 
 
-def truth_environment(sim: dict, epoch, duration_s):
+def truth_environment(sim: Simulation, epoch, duration_s):
     """The truth orbit (30×30 geopotential, NRLMSIS drag, from the synthetic TLE's state at the
-    start) and the environment the truth rotation sees along it, over [0, duration_s + 60]."""
+    start) and the environment the truth rotation sees along it, over [0, duration_s + 60].
+    ``sim`` is the ``simulation`` section of a parameter file (:class:`recon.params.Simulation`)."""
 
     def rho_truth(r, times):
-        return msis.density(r, times, sim.get("msis_indices"))
+        return msis.density(r, times, sim.msis_indices)
 
-    tle = orbit.TLEOrbit(*sim["tle"], epoch)
+    tle = orbit.TLEOrbit(*sim.tle, epoch)
     r0, v0 = tle.state(0.0)
     truth_orbit = orbit.propagate(r0, v0, epoch, duration_s + 120.0, field=geopotential.egm2008(30),
-                                  drag=orbit.Drag(sim["ballistic_m2_kg"], rho_truth))
+                                  drag=orbit.Drag(sim.ballistic_m2_kg, rho_truth))
     env = Environment.from_orbit(truth_orbit, 0.0, duration_s + 60.0, density=rho_truth, step_s=20.0, margin_s=0.0)
     return truth_orbit, env
 
 
-def simulate(params_path, duration_s=None, seed=None, *, noiseless=False):
-    """Simulate a flight from ``params_path``; returns (telemetry Dataset, truth Dataset, Truth)."""
-    params_path = resolve(params_path)
-    cfg = yaml.safe_load(params_path.read_text())
-    sim = cfg["simulation"]
-    seed = int(sim["seed"] if seed is None else seed)
+def simulate(params, duration_s=None, seed=None, *, noiseless=False):
+    """Simulate a flight.
+
+    Parameters
+    ----------
+    params : str, Path or SatelliteParams
+        The parameter file (see :func:`recon.params.load_params`); it needs a ``simulation`` section.
+    duration_s : float, optional
+        Length [s]; default ``simulation.duration_s``.
+    seed : int, optional
+        Random seed; default ``simulation.seed``.
+    noiseless : bool
+        Readings without bias, noise, disturbance, spikes, quantisation or dropouts.
+
+    Returns
+    -------
+    tel : xarray.Dataset
+        Telemetry.
+    truth_ds : xarray.Dataset
+        The truth, sampled.
+    truth : Truth
+        The truth in memory.
+    """
+    params = load_params(params)
+    sim = params.simulation
+    if sim is None:
+        raise ParameterError(params.path or "<dict>", [("simulation", "no simulation section: nothing to simulate")])
+    seed = int(sim.seed if seed is None else seed)
     rng = np.random.default_rng(seed)
-    epoch = as_datetime64(sim["start"])
-    duration_s = float(sim["duration_s"] if duration_s is None else duration_s)
+    epoch = as_datetime64(sim.start)
+    duration_s = float(sim.duration_s if duration_s is None else duration_s)
 
     truth_orbit, env = truth_environment(sim, epoch, duration_s)
     # --- truth rotation
-    body = dynamics.RigidBody(sim["inertia_kgm2"])
-    theta = np.concatenate([sim["p_m3"], sim["k_kgm2_s"], sim["m_Am2"], sim.get("torque_Nm", [0.0, 0.0, 0.0])])
-    q0 = quat.normalize(np.asarray(sim["initial_quaternion"], float))
-    w0 = np.deg2rad(np.asarray(sim["initial_omega_deg_s"], float))
+    body = dynamics.RigidBody(sim.inertia_kgm2)
+    theta = np.concatenate([sim.p_m3, sim.k_kgm2_s, sim.m_Am2, sim.torque_Nm])
+    q0 = quat.normalize(np.asarray(sim.initial_quaternion, float))
+    w0 = np.deg2rad(np.asarray(sim.initial_omega_deg_s, float))
     att = integrate_attitude(body, env, 0.0, q0, w0, theta, duration_s + 60.0, sensitivities=False, epoch=epoch)
     truth = Truth(epoch, truth_orbit, att, theta, env, body)
 
@@ -126,79 +152,79 @@ def simulate(params_path, duration_s=None, seed=None, *, noiseless=False):
          "theta": ("parameter", theta, {"long_name": "truth torque parameters"})},
         coords={"time": at_seconds(t_truth, epoch), "component": ["q0", "q1", "q2", "q3"], "axis": ["x", "y", "z"],
                 "parameter": list(dynamics.PARAM_NAMES)},
-        attrs={"satellite": cfg["satellite"], "source": "simulated", "seed": seed, "inertia_kgm2": list(sim["inertia_kgm2"])})
+        attrs={"satellite": params.satellite, "source": "simulated", "seed": seed, "inertia_kgm2": list(sim.inertia_kgm2)})
 
     # --- magnetometers
-    t_mag = _sample_times(rng, duration_s, sim.get("mag_step_s", [5.0, 10.0]),
-                          sim.get("gaps", {"per_day": 3.0, "length_s": [300.0, 1800.0]}))
+    t_mag = _sample_times(rng, duration_s, sim.mag_step_s, sim.gaps)
     b_body = truth.field_body(t_mag)
-    sensors = list(cfg["magnetometers"].keys())
-    scfg = sim["sensors"]
+    sensors = list(params.magnetometers)
     mag = np.empty((len(t_mag), len(sensors), 3))
     mounts, biases, disturbed = [], [], []
     for k, sid in enumerate(sensors):
-        sc = scfg[sid]
-        mount_nominal = np.asarray(cfg["magnetometers"][sid]["sensor_to_body"], float)
-        mis = quat.to_matrix(quat.from_rotation_vector(np.deg2rad(np.asarray(sc.get("misalignment_deg", [0, 0, 0]), float))))
+        sc = sim.sensors[sid]  # the schema checks every magnetometer has one
+        mount_nominal = params.magnetometers[sid].mount()
+        mis = quat.to_matrix(quat.from_rotation_vector(np.deg2rad(np.asarray(sc.misalignment_deg, float))))
         mount = mis @ mount_nominal  # v_body = M_true v_sensor
         h = b_body @ mount  # v_sensor = M_trueᵀ v_body, row-wise
-        bias = np.asarray(sc.get("bias_nT", [0, 0, 0]), float)
+        bias = np.asarray(sc.bias_nT, float)
         if not noiseless:
-            h = h + bias + rng.normal(0.0, cfg["magnetometers"][sid].get("noise_nT", 0.0), h.shape)
-            if sc.get("disturbed"):
-                h = h + _switching_offset(rng, t_mag, sc.get("disturbance_nT", 3000.0), sc.get("disturbance_period_s", 14400.0))
-            spikes = rng.random(len(t_mag)) < sim.get("spike_fraction", 5e-4)
-            h[spikes, rng.integers(0, 3, spikes.sum())] += rng.choice([-1, 1], spikes.sum()) * rng.uniform(3000, 15000, spikes.sum())
-            lsb = sim.get("quantum_nT", 16.0)
+            h = h + bias + rng.normal(0.0, params.magnetometers[sid].noise_nT, h.shape)
+            if sc.disturbed:
+                h = h + _switching_offset(rng, t_mag, sc.disturbance_nT, sc.disturbance_period_s)
+            spikes = rng.random(len(t_mag)) < sim.spike_fraction
+            h[spikes, rng.integers(0, 3, spikes.sum())] += (rng.choice([-1, 1], spikes.sum())
+                                                            * rng.uniform(3000, 15000, spikes.sum()))
+            lsb = sim.quantum_nT
             h = np.round(h / lsb) * lsb
-            h[rng.random(len(t_mag)) < sim.get("dropout_fraction", 3e-3)] = np.nan
+            h[rng.random(len(t_mag)) < sim.dropout_fraction] = np.nan
         mag[:, k] = h
         mounts.append(mount)
         biases.append(bias)
-        disturbed.append(bool(sc.get("disturbed", False)))
+        disturbed.append(bool(sc.disturbed))
     truth_ds["mount_true"] = (("sensor", "row", "col"), np.array(mounts), {"long_name": "true sensor-to-body matrices"})
     truth_ds["mag_bias_true"] = (("sensor", "axis"), np.array(biases), {"units": "nT"})
     truth_ds["disturbed"] = ("sensor", np.array(disturbed, dtype=np.int8), {"long_name": "1 = disturbed by onboard currents"})
     truth_ds = truth_ds.assign_coords(sensor=sensors)
 
     # --- rate sensor
-    gcfg = sim.get("gyro", {"mode": "continuous", "step_s": 12.0})
-    mode = gcfg.get("mode", "continuous")
-    if mode not in ("continuous", "sessions", "none"):
-        raise ValueError(f"simulation.gyro.mode must be continuous, sessions or none, not {mode!r}")
-    t_gyro = np.arange(0.0, duration_s, gcfg.get("step_s", 12.0))
+    gcfg = sim.gyro
+    mode = gcfg.mode  # continuous, sessions or none (checked by the schema)
+    t_gyro = np.arange(0.0, duration_s, gcfg.step_s)
     if mode == "sessions":  # one session a day (Foton M-2: 83 min, 12 s step)
-        t_gyro = t_gyro[((t_gyro - gcfg.get("session_start_s", 0.0)) % 86400.0) < gcfg.get("session_s", 4980.0)]
+        t_gyro = t_gyro[((t_gyro - gcfg.session_start_s) % 86400.0) < gcfg.session_s]
     if mode == "sessions" and len(t_gyro) == 0:
         mode = "none"  # a segment shorter than the time to the first session has no rate data
     if mode != "none":
         _, w_g = att.state(t_gyro)
-        m_g = np.asarray(cfg["gyro"]["sensor_to_body"], float)
+        m_g = params.gyro.mount()
         gyro = w_g @ m_g
         if not noiseless:
-            gyro = gyro + np.asarray(gcfg.get("bias_rad_s", [0, 0, 0]), float) + rng.normal(0.0, cfg["gyro"].get("noise_rad_s", 0.0), gyro.shape)
+            gyro = gyro + np.asarray(gcfg.bias_rad_s, float) + rng.normal(0.0, params.gyro.noise_rad_s, gyro.shape)
 
     t_orb = np.arange(0.0, duration_s + ORBIT_STEP_S, ORBIT_STEP_S)
     r_o, v_o = truth_orbit.state(t_orb)
-    variables = {"mag": (("time_mag", "sensor", "axis"), mag, {"units": "nT", "long_name": "raw magnetometer readings in each sensor's frame"}),
-                 "position": (("time_orbit", "axis"), r_o, {"units": "m", "long_name": "Greenwich position (orbit determination)"}),
-                 "velocity": (("time_orbit", "axis"), v_o, {"units": "m s-1"})}
-    coords = {"time_mag": at_seconds(t_mag, epoch), "sensor": sensors, "axis": ["x", "y", "z"], "time_orbit": at_seconds(t_orb, epoch)}
+    variables = {
+        "mag": (("time_mag", "sensor", "axis"), mag,
+                {"units": "nT", "long_name": "raw magnetometer readings in each sensor's frame"}),
+        "position": (("time_orbit", "axis"), r_o, {"units": "m", "long_name": "Greenwich position (orbit determination)"}),
+        "velocity": (("time_orbit", "axis"), v_o, {"units": "m s-1"})}
+    coords = {"time_mag": at_seconds(t_mag, epoch), "sensor": sensors, "axis": ["x", "y", "z"],
+              "time_orbit": at_seconds(t_orb, epoch)}
     if mode != "none":
         variables["gyro"] = (("time_gyro", "axis"), gyro, {"units": "rad s-1", "long_name": "rate-sensor readings in its frame"})
         coords["time_gyro"] = at_seconds(t_gyro, epoch)
     tel = xr.Dataset(
         variables,
         coords=coords,
-        attrs={"satellite": cfg["satellite"], "source": "simulated", "tle_line1": sim["tle"][0], "tle_line2": sim["tle"][1],
+        attrs={"satellite": params.satellite, "source": "simulated", "tle_line1": sim.tle[0], "tle_line2": sim.tle[1],
                "tle_note": "synthetic TLE built from the published elements at the flight start",
-               "seed": seed, "history": f"recon.simulate from {params_path.name}, seed {seed}"})
+               "seed": seed, "history": f"recon.simulate from {params.path.name if params.path else '<dict>'}, seed {seed}"})
     return tel, truth_ds, truth
 
 
-def write_flight(params_path, out_dir, duration_s=None, seed=None):
-    """Simulate and write ``telemetry.nc`` and ``truth.nc`` into ``out_dir``."""
-    tel, truth_ds, _ = simulate(params_path, duration_s, seed)
+def write_flight(params: str | Path | SatelliteParams, out_dir, duration_s=None, seed=None):
+    """Simulate (:func:`simulate`) and write ``telemetry.nc`` and ``truth.nc`` into ``out_dir``."""
+    tel, truth_ds, _ = simulate(params, duration_s, seed)
     out_dir = Path(out_dir)
     write_atomic(tel, out_dir / "telemetry.nc", compression(tel, float32=("mag",)))
     write_atomic(truth_ds, out_dir / "truth.nc", compression(truth_ds))

@@ -51,7 +51,7 @@ class CircularOrbit:
     def __init__(self, radius, inclination, epoch):
         self.radius, self.inc, self.epoch = radius, inclination, epoch
         self.n = np.sqrt(GM_EARTH / radius**3)
-        self.theta0 = frames.gmst(epoch)
+        self.sidereal0_rad = frames.gmst(epoch)
         self.t_span = (-np.inf, np.inf)
 
     def inertial(self, t):
@@ -62,7 +62,7 @@ class CircularOrbit:
 
     def state(self, t):
         r, v = self.inertial(t)
-        return frames.inertial_to_greenwich(r, v, self.theta0 + OMEGA_EARTH * np.asarray(t, float))
+        return frames.inertial_to_greenwich(r, v, self.sidereal0_rad + OMEGA_EARTH * np.asarray(t, float))
 
 
 def test_gravity_gradient_jacobi_integral():

@@ -79,11 +79,39 @@ def test_magnitude_matches_ppigrf_geodetic_and_points_north_down():
 
 
 def test_time_interpolation_is_exact():
-    r = np.array([[6.7e6, 1e5, 2e5]] * 3)
-    t = np.array(["2007-09-14", "2007-09-20", "2007-09-26"], dtype="datetime64[ns]")
-    b_joint = geomagnetic.igrf_greenwich(r, t)
-    b_single = np.array([geomagnetic.igrf_greenwich(r[i], t[i]) for i in range(3)])
-    assert np.abs(b_joint - b_single).max() < 1e-6
+    """igrf_greenwich evaluates ppigrf only at knot dates (IGRF epochs and the span ends) and
+    interpolates linearly between them. Against ppigrf.igrf_gc called at each exact date, its
+    spherical components (Br outward, Bθ southward, Bφ eastward) turned into Greenwich Cartesian
+    here: random positions, a 2003 → 2011 span crossing the 2005 and 2010 epochs, dates just
+    either side of them, mid-segment dates, and a single-date call."""
+    import ppigrf
+
+    def cartesian(br, bt, bp, th, ph):
+        e_r = np.array([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)])
+        e_t = np.array([np.cos(th) * np.cos(ph), np.cos(th) * np.sin(ph), -np.sin(th)])  # ∂/∂θ: southward
+        e_p = np.array([-np.sin(ph), np.cos(ph), 0.0])  # eastward
+        return br * e_r + bt * e_t + bp * e_p
+
+    rng = np.random.default_rng(2005)
+    special = np.array(["2003-03-01T06:00", "2004-02-29T12:00", "2004-12-31T23:00", "2005-01-01T00:00", "2005-01-01T01:00",
+                        "2006-03-03", "2007-09-20T06:00", "2008-08-08T08:08", "2009-12-31T22:30", "2010-01-01T00:00",
+                        "2010-01-01T03:00", "2011-02-10T12:00"], dtype="datetime64[ns]")
+    n = 48
+    t = np.concatenate([special, np.datetime64("2003-03-01T06:00", "ns")
+                        + rng.uniform(0, 7.9 * 365.25 * 86400, n - len(special)).astype("timedelta64[s]")])
+    th, ph, rad = np.arccos(rng.uniform(-0.97, 0.97, n)), rng.uniform(-np.pi, np.pi, n), rng.uniform(6.55e6, 7.2e6, n)
+    r = rad[:, None] * np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1)
+    ours = geomagnetic.igrf_greenwich(r, t)
+    ref = np.empty_like(ours)
+    for i in range(n):
+        br, bt, bp = ppigrf.igrf_gc(rad[i] / 1e3, np.degrees(th[i]), np.degrees(ph[i]), t[i].astype("datetime64[us]").item())
+        ref[i] = cartesian(br.item(), bt.item(), bp.item(), th[i], ph[i])
+    err = np.abs(ours - ref).max(-1)
+    single = geomagnetic.igrf_greenwich(r[6], t[6])  # one date: no epoch inside the span
+    worst = max(err.max(), np.abs(single - ref[6]).max())
+    print(f"\nIGRF time interpolation vs ppigrf at each exact date: max component difference {worst:.2e} nT "
+          f"(at {t[err.argmax()]}); |B| {np.linalg.norm(ref, axis=-1).min():.0f}–{np.linalg.norm(ref, axis=-1).max():.0f} nT")
+    assert worst <= 1e-3, f"{worst:.3e} nT at {t[err.argmax()]}"
 
 
 def test_dates_outside_igrf_raise():

@@ -1,14 +1,18 @@
-"""Batch least squares (recon.lsq): Jacobians, honest covariance (NEES), the global stage,
-outlier rejection, bad input, and the chain on a short simulated flight."""
+"""Batch least squares (recon.estimation.lsq_dynamic on the shared engine): Jacobians, honest
+covariance (NEES), the global stage, outlier rejection, bad input, and the chain."""
 
 import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from recon import dynamics, integrate, lsq
+from recon import dynamics, integrate
 from recon import quaternion as quat
 from recon.environment import Environment
+from recon.estimation import Measurements, Status, interval_bounds
+from recon.estimation.lsq_dynamic import DynamicModel, DynamicProblem, InitialState, fit_interval, global_first_stage
+from recon.estimation.segment import environment_factory
 from recon.orbit import gost_density_function
+from recon.params import LsqSettings, SatelliteParams
 from tests.conftest import EPOCH
 
 MOUNTS = {"A": np.eye(3), "B": np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])}
@@ -20,12 +24,16 @@ THETA_TRUE = np.array([1.0, 0.0, 0.0, 0.6, -0.25, 0.15, 0.0, 0.0, 0.0, 3e-5, 0.0
 
 def _cfg(estimate_p=(True, False, False), estimate_k=(True, True, True), estimate_m=(False, False, False),
          estimate_m0=(True, False, False)):
-    return {"inertia_kgm2": INERTIA,
+    return {"satellite": "test", "inertia_kgm2": INERTIA, "gyro": {"sensor_to_body": np.eye(3).tolist()},
             "magnetometers": {s: {"sensor_to_body": MOUNTS[s].tolist(), "use": True, "noise_nT": SIGMA[s]} for s in MOUNTS},
             "aerodynamics": {"p_m3": [1.0, 0.0, 0.0], "estimate": list(estimate_p)},
             "gyrostatic": {"k_kgm2_s": [0.0, 0.0, 0.0], "estimate": list(estimate_k)},
             "dipole": {"m_Am2": [0.0, 0.0, 0.0], "estimate": list(estimate_m)},
             "constant_torque": {"M0_Nm": [0.0, 0.0, 0.0], "estimate": list(estimate_m0)}}
+
+
+def _model(**estimate):
+    return DynamicModel.from_params(SatelliteParams.from_dict(_cfg(**estimate)))
 
 
 class Scenario:
@@ -48,7 +56,7 @@ class Scenario:
 
     def measurements(self, rng):
         noise = np.stack([rng.normal(0.0, SIGMA[s], (len(self.t), 3)) for s in MOUNTS], axis=1)
-        return lsq.Measurements(self.t.copy(), self.clean + noise)
+        return Measurements(self.t.copy(), self.clean + noise)
 
     def z_true_free(self, model, guess):
         """Truth z relative to the estimate's reference attitude (δφ in the body frame)."""
@@ -65,7 +73,7 @@ def scenario(foton_orbit):
 
 def _near_truth(sc, model, rng, angle_deg=2.0, rate_deg_s=0.01):
     q = quat.multiply(sc.q0, quat.from_rotation_vector(np.deg2rad(angle_deg) * rng.normal(size=3) / np.sqrt(3)))
-    return lsq.Guess(0.0, q, sc.w0 + np.deg2rad(rate_deg_s) * rng.normal(size=3), model.theta_prior.copy())
+    return InitialState(0.0, q, sc.w0 + np.deg2rad(rate_deg_s) * rng.normal(size=3), model.theta_prior.copy())
 
 
 def test_vectorised_rotation_and_jacobian_equal_the_compiled_kernels():
@@ -82,7 +90,7 @@ def test_vectorised_rotation_and_jacobian_equal_the_compiled_kernels():
 
 
 def test_selected_sensitivity_columns_equal_the_full_ones(scenario):
-    free = lsq.Model.from_params(_cfg()).free
+    free = _model().free
     full = integrate.integrate_attitude(scenario.body, scenario.env, 0.0, scenario.q0, scenario.w0, THETA_TRUE, 900.0)
     part = integrate.integrate_attitude(scenario.body, scenario.env, 0.0, scenario.q0, scenario.w0, THETA_TRUE, 900.0, columns=free)
     t = np.linspace(0.0, 900.0, 7)
@@ -92,24 +100,28 @@ def test_selected_sensitivity_columns_equal_the_full_ones(scenario):
 
 def test_centred_residual_jacobian_against_finite_differences(scenario):
     """J of Φ's centred residuals (bias eliminated) against central differences in z."""
-    model = lsq.Model.from_params(_cfg())
+    model = _model()
     meas = scenario.measurements(np.random.default_rng(3)).window(0.0, 900.0)
     guess = _near_truth(scenario, model, np.random.default_rng(4))
-    _, r, jr, _, _, _ = lsq._solve(model, scenario.env, meas, guess, 900.0, model.free, 1e-11)
+    problem = DynamicProblem(model, scenario.env, 0.0, 900.0, rtol=1e-11)
+    ev = problem.evaluate(guess, meas, model.free)
+    r, jr = ev.r, ev.jac
     scale = np.array([1e-5] * 3 + [1e-7] * 3 + [1e-3] * 3 + [1e-3] * 3 + [1e-2] * 3 + [1e-7] * 3)[model.free]
     for j in range(int(model.free.sum())):
         dz = np.zeros(int(model.free.sum()))
         dz[j] = scale[j]
-        rp = lsq._solve(model, scenario.env, meas, guess.updated(lsq._scatter(dz, model.free)), 900.0, model.free, 1e-11)[1]
-        rm = lsq._solve(model, scenario.env, meas, guess.updated(lsq._scatter(-dz, model.free)), 900.0, model.free, 1e-11)[1]
+        dz_full = np.zeros(integrate.N_Z)
+        dz_full[model.free] = dz
+        rp = problem.evaluate(guess.updated(dz_full), meas, model.free).r
+        rm = problem.evaluate(guess.updated(-dz_full), meas, model.free).r
         fd = (rp - rm) / (2 * scale[j])
-        assert np.max(np.abs(fd - jr[:, j])) <= 1e-4 * np.max(np.abs(jr[:, j])), lsq.Z_NAMES[np.flatnonzero(model.free)[j]]
+        assert np.max(np.abs(fd - jr[:, j])) <= 1e-4 * np.max(np.abs(jr[:, j])), integrate.Z_NAMES[np.flatnonzero(model.free)[j]]
 
 
 def test_bias_is_the_residual_mean_and_recovered(scenario):
-    model = lsq.Model.from_params(_cfg())
+    model = _model()
     meas = scenario.measurements(np.random.default_rng(5))
-    fit = lsq.fit_interval(model, scenario.env, meas, _near_truth(scenario, model, np.random.default_rng(6)), scenario.t1)
+    fit = fit_interval(model, scenario.env, meas, _near_truth(scenario, model, np.random.default_rng(6)), scenario.t1)
     assert fit.ok, fit.message
     for k, s in enumerate(MOUNTS):
         assert np.all(np.abs(fit.bias_nT[k] - BIAS[s]) < 5.0 * SIGMA[s] / np.sqrt(len(scenario.t)) + 20.0)
@@ -127,15 +139,15 @@ def test_nees_is_consistent_with_the_formal_covariance(long_scenario):
     model: mean NEES inside the 95 % χ² bounds. (On 1800 s, where p1 is known to only ~70 %,
     the linearised covariance is too small: mean NEES ≈ 18–21 for 11 parameters.)"""
     scenario = long_scenario
-    model = lsq.Model.from_params(_cfg())
+    model = _model()
     n = int(model.free.sum())
     rng = np.random.default_rng(2024)
     nees = []
     for _ in range(20):
         meas = scenario.measurements(rng)
-        fit = lsq.fit_interval(model, scenario.env, meas, _near_truth(scenario, model, rng), scenario.t1)
+        fit = fit_interval(model, scenario.env, meas, _near_truth(scenario, model, rng), scenario.t1)
         assert fit.ok, fit.message
-        e = scenario.z_true_free(model, fit.guess)
+        e = scenario.z_true_free(model, fit.point)
         nees.append(e @ np.linalg.solve(fit.covariance, e))
     lo, hi = chi2.ppf(0.025, 20 * n) / 20, chi2.ppf(0.975, 20 * n) / 20
     assert lo <= np.mean(nees) <= hi, (np.mean(nees), lo, hi)
@@ -146,11 +158,11 @@ def test_global_stage_needs_no_prior_knowledge(foton_orbit):
     of the true solution, for a slow and a fast rotation."""
     for w0, seed in (((0.05, 0.03, -0.02), 11), ((1.1, 0.08, -0.07), 12)):
         sc = Scenario(foton_orbit, duration_s=3000.0, w0_deg_s=w0, seed=seed)
-        model = lsq.Model.from_params(_cfg())
+        model = _model()
         meas = sc.measurements(np.random.default_rng(seed))
-        guess, msg = lsq.first_guess(model, sc.env, meas, 0.0, sc.t1)
+        guess, msg = global_first_stage(model, sc.env, meas, 0.0, sc.t1)
         assert guess is not None, msg
-        fit = lsq.fit_interval(model, sc.env, meas, guess, sc.t1)
+        fit = fit_interval(model, sc.env, meas, guess, sc.t1)
         assert fit.ok, fit.message
         q, w = fit.solution.state(sc.t)
         qt, wt = sc.truth.state(sc.t)
@@ -159,12 +171,12 @@ def test_global_stage_needs_no_prior_knowledge(foton_orbit):
 
 
 def test_outliers_are_rejected_and_counted(scenario):
-    model = lsq.Model.from_params(_cfg())
+    model = _model()
     rng = np.random.default_rng(8)
     meas = scenario.measurements(rng)
     spikes = rng.choice(len(meas.t_s), 6, replace=False)
     meas.h_nT[spikes, 0, 1] += 8000.0
-    fit = lsq.fit_interval(model, scenario.env, meas, _near_truth(scenario, model, rng), scenario.t1)
+    fit = fit_interval(model, scenario.env, meas, _near_truth(scenario, model, rng), scenario.t1)
     assert fit.ok
     assert np.all(fit.rejected[spikes, 0])
     assert 6 <= fit.n_rejected <= 12  # the spikes, and at most a few 4-σ noise samples
@@ -172,40 +184,40 @@ def test_outliers_are_rejected_and_counted(scenario):
 
 
 def test_bad_intervals_get_a_status_not_an_answer(scenario, foton_orbit):
-    model = lsq.Model.from_params(_cfg())
+    model = _model()
     rng = np.random.default_rng(9)
     meas = scenario.measurements(rng)
     guess = _near_truth(scenario, model, rng)
     # a gap over most of the interval
-    gappy = lsq.Measurements(meas.t_s.copy(), meas.h_nT.copy())
+    gappy = Measurements(meas.t_s.copy(), meas.h_nT.copy())
     gappy.h_nT[(meas.t_s > 120.0)] = np.nan
-    assert lsq.fit_interval(model, scenario.env, gappy, guess, scenario.t1).status == lsq.STATUS_FEW
+    assert fit_interval(model, scenario.env, gappy, guess, scenario.t1).status == Status.TOO_FEW_SAMPLES
     # wrong model: a sensor whose mounting is 90° off cannot be fitted
     cfg = _cfg()
     cfg["magnetometers"]["B"]["sensor_to_body"] = np.eye(3).tolist()
-    fit = lsq.fit_interval(lsq.Model.from_params(cfg), scenario.env, meas, guess, scenario.t1)
-    assert fit.status in (lsq.STATUS_BAD_FIT, lsq.STATUS_NOT_CONVERGED)
+    fit = fit_interval(DynamicModel.from_params(SatelliteParams.from_dict(cfg)), scenario.env, meas, guess, scenario.t1)
+    assert fit.status in (Status.BAD_FIT, Status.NOT_CONVERGED)
     # no rotation, no orbit motion to speak of: all torque parameters from 2 minutes of data
     still = Scenario(foton_orbit, duration_s=240.0, w0_deg_s=(0.0, 0.0, 0.0), seed=3)
     cfg = _cfg(estimate_p=(True, True, True), estimate_m=(True, True, True), estimate_m0=(True, True, True))
-    m2 = lsq.Model.from_params(cfg)
-    fit = lsq.fit_interval(m2, still.env, still.measurements(rng), lsq.Guess(0.0, still.q0, still.w0, m2.theta_prior.copy()), still.t1,
-                           lsq.Settings(min_samples=20))
-    assert fit.status == lsq.STATUS_UNOBSERVABLE, (fit.status, fit.condition)
+    m2 = DynamicModel.from_params(SatelliteParams.from_dict(cfg))
+    fit = fit_interval(m2, still.env, still.measurements(rng), InitialState(0.0, still.q0, still.w0, m2.theta_prior.copy()), still.t1,
+                           LsqSettings(min_samples=20))
+    assert fit.status == Status.UNOBSERVABLE, (fit.status, fit.condition)
 
 
 def test_bad_input_raises():
     with pytest.raises(ValueError, match="not in the parameter file"):
-        lsq.Model.from_params(_cfg(), ["Z9"])
+        DynamicModel.from_params(SatelliteParams.from_dict(_cfg()), ["Z9"])
     with pytest.raises(ValueError, match="overlap"):
-        lsq.interval_bounds(0.0, 1e4, 800.0, 800.0)
+        interval_bounds(0.0, 1e4, 800.0, 800.0)
 
 
 def test_interval_chain_covers_the_span():
-    b = lsq.interval_bounds(0.0, 60200.0, 6200.0, 800.0)
+    b = interval_bounds(0.0, 60200.0, 6200.0, 800.0)
     assert len(b) == 11 and b[0] == (0.0, 6200.0) and b[-1][1] == 60200.0
     assert all(abs((b[k][1] - b[k + 1][0]) - 800.0) < 1e-9 for k in range(10))
-    b = lsq.interval_bounds(0.0, 20000.0, 6200.0, 800.0)
+    b = interval_bounds(0.0, 20000.0, 6200.0, 800.0)
     assert b[-1] == (13800.0, 20000.0) and all(hi - lo == 6200.0 for lo, hi in b)
 
 
@@ -213,8 +225,9 @@ def test_estimator_atmosphere_choice(foton_orbit):
     t_span = (0.0, 600.0)
     envs = {}
     for name in ("GOST R 25645.166-2004", "NRLMSIS 2.1"):
-        envs[name] = lsq.environment_factory({"atmosphere": {"model": name}}, foton_orbit, EPOCH, t_span)(0.0, 600.0)
+        params = SatelliteParams.from_dict({**_cfg(), "atmosphere": {"model": name}})
+        envs[name] = environment_factory(params, foton_orbit, EPOCH, t_span)(0.0, 600.0)
     rho_g, rho_m = (envs[n].at(300.0)[2] for n in envs)
     assert 1e-12 < rho_g < 1e-10 and 1e-12 < rho_m < 1e-10 and rho_g != rho_m
     with pytest.raises(ValueError, match="atmosphere.model"):
-        lsq.environment_factory({"atmosphere": {"model": "Jacchia"}}, foton_orbit, EPOCH, t_span)
+        environment_factory(SatelliteParams.from_dict({**_cfg(), "atmosphere": {"model": "Jacchia"}}), foton_orbit, EPOCH, t_span)

@@ -6,9 +6,8 @@ higher-fidelity simulator (NRLMSIS instead of GOST, 30×30 field, misaligned sen
 
 import numpy as np
 import pytest
-import yaml
-
-from recon import lsq, simulate, validation
+from recon import load_params, simulate, validation
+from recon.estimation import lsq_dynamic
 from recon.paths import resolve
 
 pytestmark = pytest.mark.slow
@@ -19,18 +18,18 @@ SENSORS = ["M1", "M3", "M4"]
 def fig1():
     params = resolve("params/foton_m3.yaml")
     tel, truth, _ = simulate.simulate(params, duration_s=60300.0)
-    cfg = yaml.safe_load(params.read_text())
+    cfg = load_params(params)
     return tel, truth, cfg
 
 
 def test_fig1_accuracy_against_truth(fig1):
     tel, truth, cfg = fig1
-    chain = lsq.reconstruct(tel, cfg, sensors=SENSORS, duration_s=60200.0)
-    prod = lsq.product(chain, tel)
+    chain = lsq_dynamic.reconstruct(tel, cfg, sensors=SENSORS, duration_s=60200.0)
+    prod = chain.to_dataset()
     assert len(chain.fits) == 11 and all(f.ok for f in chain.fits)
     ang, dw = validation.errors(prod, truth)
     joints = np.rad2deg(prod.overlap_rms_angle.values[1:])
-    noise = np.array([cfg["magnetometers"][s]["noise_nT"] for s in SENSORS])
+    noise = np.array([cfg.magnetometers[s].noise_nT for s in SENSORS])
     rms = np.sqrt(np.mean(prod.residual_rms.values ** 2, axis=(0, 2)))
     print(f"\nFig. 1 span: attitude error RMS {np.rad2deg(validation.rms(ang)):.3f}°, ω error RMS {validation.rms(dw):.2e} rad/s; "
           f"joints RMS max {joints.max():.3f}°; residual RMS {rms.round(0)} nT vs noise {noise}")
@@ -42,8 +41,8 @@ def test_fig1_accuracy_against_truth(fig1):
 
 def test_global_stage_converges_on_every_interval_without_help(fig1):
     tel, truth, cfg = fig1
-    chain = lsq.reconstruct(tel, cfg, sensors=SENSORS, duration_s=60200.0, global_every_interval=True)
-    prod = lsq.product(chain, tel)
+    chain = lsq_dynamic.reconstruct(tel, cfg, sensors=SENSORS, duration_s=60200.0, global_every_interval=True)
+    prod = chain.to_dataset()
     a, _ = validation.per_interval(prod, truth)
     ok = np.array([f.ok for f in chain.fits]) & (np.rad2deg(a) < 0.5)
     print(f"\nglobal stage alone: {ok.sum()} of {len(ok)} intervals converge to the truth")

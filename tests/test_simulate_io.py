@@ -5,7 +5,6 @@ import pytest
 import xarray as xr
 
 from recon import io, simulate
-from recon import quaternion as quat
 
 PARAMS = "params/foton_m3.yaml"
 
@@ -16,20 +15,44 @@ def short_flight():
 
 
 def test_noiseless_measurements_equal_rotated_model_field():
+    """Noiseless readings = M_trueᵀ R(q)ᵀ B, built here without recon's rotation, mounting or
+    field code: M_true = R(misalignment) · M_nominal from the parameter file (scipy rotation
+    vector), q the integrated truth attitude (scalar first, body → Greenwich, via scipy), B from
+    ppigrf at each sample date and at the truth position (the truth file's 5-s Greenwich
+    positions and velocities, cubic Hermite), spherical → Cartesian here."""
+    import ppigrf
+    import yaml
+    from scipy.interpolate import CubicHermiteSpline
+    from scipy.spatial.transform import Rotation
+
     tel, truth_ds, truth = simulate.simulate(PARAMS, duration_s=3600.0, noiseless=True)
-    t = (tel.time_mag.values - tel.time_mag.values[0]) / np.timedelta64(1, "s")
-    t = t + (tel.time_mag.values[0] - truth.epoch) / np.timedelta64(1, "s")
-    b_body = truth.field_body(t)
+    with open(PARAMS) as f:
+        cfg = yaml.safe_load(f)
+    epoch = np.datetime64(cfg["simulation"]["start"], "ns")
+    t = (tel.time_mag.values - epoch) / np.timedelta64(1, "s")
+    tt = (truth_ds.time.values - epoch) / np.timedelta64(1, "s")
+    r = CubicHermiteSpline(tt, truth_ds.position.values, truth_ds.velocity.values, axis=0)(t)
+    rad = np.linalg.norm(r, axis=-1)
+    th, ph = np.arccos(r[:, 2] / rad), np.arctan2(r[:, 1], r[:, 0])
+    dates = list(tel.time_mag.values.astype("datetime64[us]").tolist())
+    br, bt, bp = (np.diagonal(x) for x in ppigrf.igrf_gc(rad / 1e3, np.degrees(th), np.degrees(ph), dates))  # date i at point i
+    e_r = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1)
+    e_t = np.stack([np.cos(th) * np.cos(ph), np.cos(th) * np.sin(ph), -np.sin(th)], -1)  # southward
+    e_p = np.stack([-np.sin(ph), np.cos(ph), 0.0 * ph], -1)  # eastward
+    b_greenwich = br[:, None] * e_r + bt[:, None] * e_t + bp[:, None] * e_p
+    q, _ = truth.attitude.state(t)
+    body_to_greenwich = Rotation.from_quat(q[:, [1, 2, 3, 0]])  # scipy is scalar-last
+    b_body = body_to_greenwich.inv().apply(b_greenwich)
+    assert list(tel.sensor.values) == list(cfg["magnetometers"])
     worst = 0.0
-    for k in range(tel.sizes["sensor"]):
-        mount = truth_ds.mount_true.values[k]
-        expect = b_body @ mount
+    for k, sid in enumerate(tel.sensor.values):
+        nominal = np.array(cfg["magnetometers"][sid]["sensor_to_body"], float)
+        mount = Rotation.from_rotvec(cfg["simulation"]["sensors"][sid]["misalignment_deg"], degrees=True).as_matrix() @ nominal
+        expect = b_body @ mount  # v_sensor = M_trueᵀ v_body, row-wise
         worst = max(worst, np.abs(tel.mag.values[:, k] - expect).max())
-    assert worst <= 1e-6, worst
-    # the truth file's quaternions are the integrated ones on its grid
-    tt = (truth_ds.time.values - truth.epoch) / np.timedelta64(1, "s")
-    q, _ = truth.attitude.state(tt)
-    assert np.max(quat.angle_between(q, truth_ds.quaternion.values)) < 1e-9
+    print(f"\nnoiseless readings vs independent M_trueᵀ R(q)ᵀ B (ppigrf, scipy): {len(t)} samples × {tel.sizes['sensor']} sensors, "
+          f"max difference {worst:.2e} nT")
+    assert worst <= 1e-3, worst  # nT; |B| ≈ 2–5e4 nT
 
 
 def test_same_seed_same_arrays(short_flight):

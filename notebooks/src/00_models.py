@@ -3,17 +3,19 @@
 # Orbit (EGM2008 16×16 + GOST R 25645.166-2004 drag, Greenwich frame), IGRF-14 along it, the
 # density (GOST, with NRLMSIS 2.1 for comparison) and a free rotation under the four torques
 # (gravity gradient, aerodynamic, gyrostatic, own dipole, plus the constant body torque).
-# %% parameters
+# %% tags=["parameters"]
 telemetry = "data/foton_m3/telemetry.nc"
 params = "params/foton_m3.yaml"
 out_dir = "reports"
 start = None
 duration_s = 16200.0
 # %%
-import numpy as np
 import matplotlib.pyplot as plt
+import numpy as np
 import yaml
-from recon import dynamics, environment, frames, geomagnetic, integrate, msis, orbit, plots, quaternion as quat
+
+from recon import dynamics, environment, frames, geomagnetic, integrate, msis, orbit, plots
+from recon import quaternion as quat
 from recon.epochs import as_datetime64, at_seconds
 from recon.paths import resolve
 

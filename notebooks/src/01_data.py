@@ -2,16 +2,17 @@
 # # 01 — The simulated flight: what the telemetry and the truth look like
 # Raw magnetometer components per sensor, the rate-sensor data, and the truth angles γ, δ, β and
 # ω — the picture to look at before reconstructing anything.
-# %% parameters
+# %% tags=["parameters"]
 telemetry = "data/foton_m3/telemetry.nc"
 params = "params/foton_m3.yaml"
 out_dir = "reports"
 start = None
 duration_s = None
 # %%
-import numpy as np
 import matplotlib.pyplot as plt
+import numpy as np
 import xarray as xr
+
 from recon import io, plots
 from recon.paths import resolve
 

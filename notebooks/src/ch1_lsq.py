@@ -6,7 +6,7 @@
 # back to the global first stage (no prior knowledge of the motion) when that fails.
 # Reproduces Fig. 1 (the first `fig1_intervals` intervals: γ, δ, β | ω | quaternion), the
 # residuals, a table of per-interval statistics, and the evolution of the motion over the run.
-# %% parameters
+# %% tags=["parameters"]
 telemetry = "data/foton_m3/telemetry.nc"
 params = "params/foton_m3.yaml"
 out_dir = "reports"
@@ -23,6 +23,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 import xarray as xr
+
 from recon import frames, io, lsq, motion, plots, validation
 from recon.epochs import seconds_since
 from recon.paths import resolve

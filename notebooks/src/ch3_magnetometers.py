@@ -3,7 +3,7 @@
 # h(n) = Δ + B H(n): B ∈ SO(3) from sensor 2's frame to sensor 1's and the bias difference Δ by
 # least squares (SVD of the centred 3×3 cross matrix). Reproduces Fig. 6: three intervals
 # (start, middle, end of the flight), sensor 1 and sensor 2 mapped into sensor 1's frame.
-# %% parameters
+# %% tags=["parameters"]
 telemetry = "data/foton_m3/telemetry.nc"
 params = "params/foton_m3.yaml"
 out_dir = "reports"
@@ -12,10 +12,12 @@ duration_s = None
 window_s = 10800.0
 pair = "M3-M4"
 # %%
-import numpy as np
 import matplotlib.pyplot as plt
+import numpy as np
 import pandas as pd
-from recon import io, magnetometers as mm, plots
+
+from recon import io, plots
+from recon import magnetometers as mm
 from recon.paths import resolve
 
 plots.use_style()

@@ -1,0 +1,25 @@
+"""The estimation core shared by every method, and the methods built on it.
+
+Layering (strict: a module imports only those above it in this table, and nothing here imports
+the Chapter 3 module :mod:`recon.magnetometers`, which imports from here instead):
+
+| module | job |
+|---|---|
+| :mod:`.status` | one status vocabulary (:class:`Status`) for every method and the magnetometer check |
+| :mod:`.sensors` | magnetometer samples, the model field ĥ = Mᵀ R(q)ᵀ H in each sensor and ∂ĥ/∂q, Φ (2)'s bias-eliminated residuals, the rate-sensor model |
+| :mod:`.segment` | problem set-up, once: telemetry → measurements, orbit, environment factory (:func:`prepare`) |
+| :mod:`.engine` | the least-squares engine: LM → GN, formal covariance, condition, k·σ rejection, verdict |
+| :mod:`.first_stage` | Wahba by SVD, attitude-independent biases, kinematic candidates from no prior knowledge |
+| :mod:`.chain` | overlapping interval chains, overlap mismatch, stitching |
+| :mod:`.products` | CF builders: attitude series, per-sample residuals and flags, per-interval tables |
+| :mod:`.information` | the nonlinear information-form filter (f1, f2) and RTS smoother core |
+| :mod:`.lsq_dynamic` | Chapter 1 batch LSQ with the full motion model (``lsq_dynamic``) |
+"""
+
+from .chain import Chain, interval_bounds
+from .segment import Segment, prepare
+from .sensors import Measurements, RateMeasurements, RateSensor, SensorModel
+from .status import Status
+
+__all__ = ["Chain", "Measurements", "RateMeasurements", "RateSensor", "Segment", "SensorModel", "Status", "interval_bounds",
+           "prepare"]

@@ -1,0 +1,505 @@
+"""Chapter 1 nonlinear Kalman filter (information form, variants f1 and f2) and nonlinear RTS
+smoother for the rotational motion from magnetometer data (METHODS.md §1c); method names
+``kf_f1``, ``kf_f2`` and ``rts``.
+
+The generic filter algebra — prediction Z_n, P'_n^{-1}; the f1 and f2 costs minimised by
+Gauss–Newton; the smoother's g and Q_n — is :mod:`recon.estimation.information`. This module
+supplies the attitude models F_n, G_n for it and runs it over a segment.
+
+State at node t_n (:class:`FilterLayout`), dimension 6 + n_θ + 3 n_s (15 for one sensor and the
+dissertation's torque set p1, k):
+
+    x = (δφ, ω, θ_free, b_1, …, b_s),  q(t_n) = q_ref,n ⊗ exp(δφ/2)
+
+δφ a body-frame rotation about the node's reference quaternion, ω the absolute rate [rad/s],
+θ_free the torque parameters the parameter file estimates (as the batch LSQ), b_s the bias [nT]
+of each used magnetometer in its own frame. θ and b are constant on each step and receive
+process noise: x_n = F_n(x_{n-1}) + η_n, L_n = diag(σ_block² Δt_n) with the random-walk densities
+of ``methods.kalman.process_noise``.
+
+F_n integrates the motion equations *and* their variational equations from t_{n-1} to t_n
+(:func:`recon.integrate.integrate_attitude`) and expresses the end attitude about the reference
+of node n: δφ_n = 2 log(q_ref,nᵀ ⊗ q(t_n)), so its Jacobian carries the right Jacobians of the
+rotation-vector chart at both ends (exact, not a small-angle approximation):
+
+    ∂δφ_n/∂x = J_r(δφ_n)⁻¹ · 2 Ξ(q(t_n))ᵀ · ∂q(t_n)/∂x,   ∂q(t_0)/∂δφ = ½ Ξ(q(t_0)) J_r(δφ).
+
+G_n: every valid sample of every used sensor in (t_{n-1}, t_n], h = M_sᵀ R(q(t))ᵀ H(t) + b_s, q(t)
+from the DOP853 dense output; for f1 integrated back from t_n to t_{n-1} (from x_n), for f2
+forward from t_{n-1} (G̃_n = G_n ∘ F_n). K_n = diag(σ_s²).
+
+Re-centring (multiplicative attitude): the reference of node n is first the predicted attitude
+(so x'_n has δφ = 0); after the update x̂_n has δφ̂ ≠ 0, and the reference is moved onto it,
+q_ref,n ← q_ref,n ⊗ exp(δφ̂/2), δφ̂ ← 0. This change of chart, δφ_new = 2 log(exp(−δφ̂/2) ⊗
+exp(δφ/2)), has the Jacobian J = J_r(δφ_new)⁻¹ J_r(δφ) on the attitude block (identity on the
+rest), so the covariance is reset as P ← J P Jᵀ (information: J^{-T} P^{-1} J^{-1}) with J taken
+at x̂_n; the prediction of the step (x'_n, P'_n, A_n, F_n, L_n) is re-expressed in the new chart as
+well, so that the smoother sees one chart per node.
+
+Grids: f2 on a uniform grid Δt (``methods.kalman.grid_s_f2``, 200 s and 500 s); f1 at the ends of
+the integrator's own steps: from each node the state is integrated 100 s ahead and the next node
+is the last DOP853 step end at least 50 s ahead (t_n − t_{n-1} ∈ [50, 100] s).
+
+Start: with no prior knowledge, from the batch method's global first stage and fit on the first
+interval (:func:`initial_estimate`); its formal covariance inflated by ``prior_inflation`` (the
+prior uses the same data as the first filter steps).
+
+Outliers: samples whose standardised innovation exceeds ``methods.kalman.innovation_reject_sigma``
+are dropped from the update, flagged and counted. Divergence: the NIS summed over the last
+``nis_window`` steps with data beyond its 99.9 % χ² quantile flags the node ``diverged`` and the
+filter restarts from a batch solution on the next interval (:func:`initial_estimate` at that time).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .. import dynamics
+from .. import quaternion as quat
+from ..integrate import N_Z, Z_ATTITUDE, Z_OMEGA, integrate_attitude
+from . import information as inf
+from .lsq_dynamic import DynamicModel, InitialState, fit_interval, global_first_stage
+from .sensors import field_in_sensors
+from .status import Status
+
+__all__ = ["FilterLayout", "AttitudeFilterModel", "FilterRun", "initial_estimate", "run_filter", "run_smoother", "next_f1_node"]
+
+F1_MIN_STEP_S, F1_MAX_STEP_S = 50.0, 100.0
+
+
+@dataclass(frozen=True)
+class FilterLayout:
+    """Layout of the filter state: δφ (3), ω (3), the estimated θ components, 3 biases per sensor."""
+
+    theta_index: np.ndarray  # indices into the 12 components of θ
+    sensors: tuple
+
+    @property
+    def n_theta(self) -> int:
+        return len(self.theta_index)
+
+    @property
+    def n_sensors(self) -> int:
+        return len(self.sensors)
+
+    @property
+    def dim(self) -> int:
+        return 6 + self.n_theta + 3 * self.n_sensors
+
+    attitude = slice(0, 3)
+    omega = slice(3, 6)
+
+    @property
+    def theta(self) -> slice:
+        return slice(6, 6 + self.n_theta)
+
+    @property
+    def bias(self) -> slice:
+        return slice(6 + self.n_theta, self.dim)
+
+    def names(self) -> list[str]:
+        return (["dphi1", "dphi2", "dphi3", "omega1", "omega2", "omega3"] + [dynamics.PARAM_NAMES[i] for i in self.theta_index]
+                + [f"bias_{s}_{a}" for s in self.sensors for a in "xyz"])
+
+    def units(self) -> list[str]:
+        return (["rad"] * 3 + ["rad s-1"] * 3 + [dynamics.PARAM_UNITS[i] for i in self.theta_index]
+                + ["nT"] * (3 * self.n_sensors))
+
+    def z_columns(self) -> np.ndarray:
+        """Mask over the 18 components of z (δφ, ω0, θ) that the state carries."""
+        free = np.zeros(N_Z, bool)
+        free[:6] = True
+        free[6 + self.theta_index] = True
+        return free
+
+
+@dataclass
+class AttitudeFilterModel:
+    """F_n and G_n of the attitude filter over one environment (the whole segment)."""
+
+    model: DynamicModel
+    env: object
+    layout: FilterLayout
+    rtol: float = 1e-10
+
+    # ------------------------------------------------------------------ state ↔ motion
+    def theta_full(self, x) -> np.ndarray:
+        th = self.model.theta_prior.copy()
+        th[self.layout.theta_index] = x[self.layout.theta]
+        return th
+
+    def start(self, x, q_ref) -> np.ndarray:
+        """q = q_ref ⊗ exp(δφ/2) of a state."""
+        return quat.normalize(quat.multiply(q_ref, quat.from_rotation_vector(x[self.layout.attitude])))
+
+    def integrate(self, x, q_ref, t_a, t_b, sensitivities=True):
+        """Motion from state x at t_a (attitude about q_ref) to t_b, with ∂(q, ω)/∂(z columns)."""
+        return integrate_attitude(self.model.body, self.env, t_a, self.start(x, q_ref), x[self.layout.omega], self.theta_full(x), t_b,
+                                  sensitivities=sensitivities, rtol=self.rtol, columns=self.layout.z_columns())
+
+    def _state_columns(self, sol, t, x_start):
+        """∂(q, ω)(t)/∂x_start (…, 7, dim): the z sensitivities with δφ through J_r(δφ), biases zero."""
+        lay = self.layout
+        s = sol.sensitivity(t)[..., self.layout.z_columns()]  # (…, 7, 6 + nθ)
+        out = np.zeros(s.shape[:-1] + (lay.dim,))
+        out[..., :, lay.attitude] = s[..., :, Z_ATTITUDE] @ quat.right_jacobian(x_start[lay.attitude])
+        out[..., :, lay.omega] = s[..., :, Z_OMEGA]
+        out[..., :, lay.theta] = s[..., :, 6:]
+        return out
+
+    # ------------------------------------------------------------------ F_n
+    def transition(self, x, q_ref_in, t_a, t_b, q_ref_out, sol=None):
+        """(F_n(x), A_n) with the end attitude about ``q_ref_out``; ``sol`` reuses an integration."""
+        lay = self.layout
+        sol = self.integrate(x, q_ref_in, t_a, t_b) if sol is None else sol
+        q, w = sol.state(t_b)
+        q = quat.normalize(q)
+        dphi = quat.to_rotation_vector(quat.multiply(quat.conjugate(q_ref_out), q))
+        s = self._state_columns(sol, t_b, x)
+        a = np.zeros((lay.dim, lay.dim))
+        # δφ_n = J_r(δφ_n)⁻¹ · 2 Ξ(q)ᵀ δq
+        a[lay.attitude] = quat.right_jacobian_inverse(dphi) @ (2.0 * dynamics.xi(q).T @ s[0:4])
+        a[lay.omega] = s[4:7]
+        a[lay.theta, lay.theta] = np.eye(lay.n_theta)
+        a[lay.bias, lay.bias] = np.eye(3 * lay.n_sensors)
+        x_out = x.copy()
+        x_out[lay.attitude], x_out[lay.omega] = dphi, w
+        return x_out, a
+
+    # ------------------------------------------------------------------ G_n
+    def measurement_model(self, x, q_ref, t_from, t_to, t_samples, pairs):
+        """(ĥ + b (m,), ∂/∂x (m, dim)) at the samples ``pairs`` = (time index, sensor index) of
+        ``t_samples``, integrating from the state x at t_from (attitude about q_ref) to t_to."""
+        lay = self.layout
+        sol = self.integrate(x, q_ref, t_from, t_to)
+        ti, si = pairs
+        t = t_samples[ti]
+        q, _ = sol.state(t)
+        b_g = self.env.at(t)[3]
+        h, dh_dq = field_in_sensors(self.model.sensors, q, b_g, jacobian=True)  # (k, s, 3), (k, s, 3, 4)
+        s = self._state_columns(sol, t, x)  # (k, 7, dim)
+        k = np.arange(len(t))
+        g = h[k, si] + x[lay.bias].reshape(lay.n_sensors, 3)[si]
+        jac = np.einsum("kij,kjd->kid", dh_dq[k, si], s[:, 0:4, :])
+        for a in range(3):
+            jac[k, a, lay.bias.start + 3 * si + a] = 1.0
+        return g.reshape(-1), jac.reshape(-1, lay.dim), sol
+
+    # ------------------------------------------------------------------ re-centring
+    def recentre(self, x, info, q_ref):
+        """Move the reference onto the estimate: (x with δφ = 0, information in the new chart,
+        new reference, J of the chart change at x)."""
+        lay = self.layout
+        dphi = x[lay.attitude].copy()
+        j = np.eye(lay.dim)
+        j[lay.attitude, lay.attitude] = quat.right_jacobian(dphi)
+        # P ← J P Jᵀ  ⇔  P⁻¹ ← J⁻ᵀ P⁻¹ J⁻¹
+        j_inv = np.linalg.inv(j)
+        x_new = x.copy()
+        x_new[lay.attitude] = 0.0
+        return x_new, j_inv.T @ info @ j_inv, self.start(x, q_ref), j
+
+
+def chart_change(layout: FilterLayout, x, q_ref_old, q_ref_new):
+    """x expressed about another reference, and the Jacobian of the change (attitude block
+    J_r(δφ_new)⁻¹ J_r(δφ_old))."""
+    q = quat.multiply(q_ref_old, quat.from_rotation_vector(x[layout.attitude]))
+    dphi_new = quat.to_rotation_vector(quat.multiply(quat.conjugate(q_ref_new), q))
+    j = np.eye(layout.dim)
+    j[layout.attitude, layout.attitude] = quat.right_jacobian_inverse(dphi_new) @ quat.right_jacobian(x[layout.attitude])
+    x_new = x.copy()
+    x_new[layout.attitude] = dphi_new
+    return x_new, j
+
+
+def process_noise(layout: FilterLayout, settings, dt_s) -> np.ndarray:
+    """L_n as variances (dim,): random-walk densities σ² Δt per block (``methods.kalman.process_noise``)."""
+    pn = settings.process_noise
+    per_theta = np.repeat([pn.aero_m3_per_sqrt_s, pn.gyrostatic_per_sqrt_s, pn.dipole_Am2_per_sqrt_s, pn.torque_Nm_per_sqrt_s], 3)
+    sig = np.concatenate([np.full(3, pn.attitude_rad_per_sqrt_s), np.full(3, pn.omega_rad_s_per_sqrt_s),
+                          per_theta[layout.theta_index], np.full(3 * layout.n_sensors, pn.bias_nT_per_sqrt_s)])
+    # a zero density would make L_n singular: a floor far below any physical effect
+    return np.maximum(sig, 1e-15) ** 2 * dt_s
+
+
+@dataclass
+class Estimate0:
+    """A starting point of the filter: state x at t (δφ = 0 about q_ref), its covariance and provenance."""
+
+    t: float
+    x: np.ndarray
+    cov: np.ndarray
+    q_ref: np.ndarray
+    message: str = ""
+
+
+def initial_estimate(segment, model: DynamicModel, layout: FilterLayout, t_start, *, prior_inflation=100.0,
+                     bias_sigma_nT=100.0) -> Estimate0 | None:
+    """The filter's start with no prior knowledge: the batch method's global first stage and fit
+    on [t_start, t_start + interval_s]; the state and its formal covariance at t_start, the
+    covariance inflated by ``prior_inflation``, biases from the fit (residual means) with 1-σ
+    ``bias_sigma_nT``. None when no batch solution is found."""
+    settings = segment.params.methods.lsq
+    t_end = min(t_start + settings.interval_s, segment.t_last)
+    meas = segment.meas.window(t_start, t_end)
+    env = segment.make_env(t_start, t_end)
+    guess, msg = global_first_stage(model, env, meas, t_start, t_end, settings)
+    if guess is None:
+        return None
+    fit = fit_interval(model, env, meas, guess, t_end, settings)
+    if not fit.ok:
+        return None
+    p: InitialState = fit.point
+    x = np.zeros(layout.dim)
+    x[layout.omega] = p.w0
+    x[layout.theta] = p.theta[layout.theta_index]
+    x[layout.bias] = fit.bias_nT.reshape(-1)
+    cov = np.zeros((layout.dim, layout.dim))
+    cols = np.flatnonzero(fit.free)  # components of z in the fit's covariance
+    want = np.flatnonzero(layout.z_columns())
+    pos = [int(np.flatnonzero(cols == c)[0]) for c in want]
+    cov[:6 + layout.n_theta, :6 + layout.n_theta] = fit.covariance[np.ix_(pos, pos)] * prior_inflation
+    cov[layout.bias, layout.bias] = np.eye(3 * layout.n_sensors) * bias_sigma_nT**2
+    return Estimate0(t_start, x, cov, p.q0, f"batch start on [{t_start:.0f}, {t_end:.0f}] s: {msg}")
+
+
+def next_f1_node(afm: AttitudeFilterModel, x, q_ref, t_a, t_last):
+    """Next f1 node after t_a: the last DOP853 step end in [t_a + 50, t_a + 100] s of the motion
+    from x (the integrator's own steps), or t_a + 100 s when a step is longer; capped at t_last."""
+    t_probe = min(t_a + F1_MAX_STEP_S, t_last)
+    if t_probe - t_a <= F1_MIN_STEP_S:
+        return t_probe
+    sol = afm.integrate(x, q_ref, t_a, t_probe, sensitivities=False)
+    ends = np.asarray(sol.solution.ts, float)
+    ok = ends[(ends >= t_a + F1_MIN_STEP_S - 1e-9) & (ends <= t_probe + 1e-9)]
+    return float(ok.max()) if len(ok) else t_probe
+
+
+@dataclass
+class FilterStep:
+    """One step (t_{n-1}, t_n] of a run, in the final chart of each node."""
+
+    t0: float
+    t1: float
+    q_ref0: np.ndarray  # reference of node n-1 (final)
+    q_ref1: np.ndarray  # reference of node n (final)
+    update: object  # information.Update (re-centred)
+    pairs: tuple  # (time index, sensor index) of the step's samples in segment.meas
+    rejected: np.ndarray  # (m_samples,) bool: a sample with any component rejected
+    restart: bool = False
+    status: Status = Status.OK
+
+
+@dataclass
+class FilterRun:
+    """A forward pass (and, after :func:`run_smoother`, the smoothed states) over a segment."""
+
+    segment: object = field(repr=False)
+    afm: AttitudeFilterModel = field(repr=False)
+    variant: str
+    t_nodes: np.ndarray
+    x0: np.ndarray
+    info0: np.ndarray
+    q_ref0: np.ndarray
+    steps: list = field(repr=False)
+    smoothed: object = None  # information.Smoothed
+    messages: list = field(default_factory=list)
+
+    @property
+    def method(self) -> str:
+        if self.smoothed is not None:
+            return "rts"
+        return "kf_f1" if self.variant == "f1" else "kf_f2"
+
+    def node_states(self, smoothed=False):
+        """(x_n (N+1, dim), P_n (N+1, dim, dim), q_ref_n (N+1, 4)) at the nodes."""
+        q_ref = np.array([self.q_ref0] + [s.q_ref1 for s in self.steps])
+        if smoothed:
+            return self.smoothed.x, self.smoothed.cov, q_ref
+        x = np.array([self.x0] + [s.update.x for s in self.steps])
+        cov = np.array([inf.Gaussian(x=self.x0, info=self.info0).covariance()] + [s.update.state.covariance() for s in self.steps])
+        return x, cov, q_ref
+
+    def to_dataset(self, **kw):
+        from .kalman_products import filter_product
+
+        return filter_product(self, **kw)
+
+
+def _step_data(segment, t_a, t_b):
+    """Indices (time, sensor) of the valid samples in (t_a, t_b], and y (m,), K (m,) for them."""
+    meas = segment.meas
+    lo, hi = np.searchsorted(meas.t_s, [t_a, t_b], side="right")
+    valid = meas.valid[lo:hi]
+    ti, si = np.nonzero(valid)
+    ti = ti + lo
+    y = meas.h_nT[ti, si].reshape(-1)
+    k = np.repeat(segment.sensors.sigma_nT[si] ** 2, 3)
+    return (ti, si), y, k
+
+
+def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=None, prior_inflation=100.0,
+               progress=None, max_restarts=10) -> FilterRun:
+    """The forward pass of variant ``"f1"`` or ``"f2"`` over a prepared segment.
+
+    ``grid_s`` is the f2 grid step (default the first of ``methods.kalman.grid_s_f2``); ``start``
+    an :class:`Estimate0` (default: :func:`initial_estimate` at the segment start).
+    """
+    from scipy.stats import chi2
+
+    if variant not in ("f1", "f2"):
+        raise ValueError(f"variant must be 'f1' or 'f2', got {variant!r}")
+    params = segment.params
+    kset = params.methods.kalman
+    grid_s = float(grid_s or kset.grid_s_f2[0])
+    reject_sigma = float(reject_sigma or kset.innovation_reject_sigma)
+    model = DynamicModel.from_params(params, segment.sensors.sensors)
+    layout = FilterLayout(np.flatnonzero(model.free[6:]), segment.sensors.sensors)
+    afm = AttitudeFilterModel(model, segment.make_env(segment.t_first, segment.t_last), layout, params.methods.lsq.rtol)
+    messages = []
+    est = start or initial_estimate(segment, model, layout, segment.t_first, prior_inflation=prior_inflation)
+    if est is None:
+        raise RuntimeError("the filter found no batch solution to start from on the first interval")
+    messages.append(est.message)
+    x = est.x
+    info = inf.Gaussian.from_covariance(est.x, est.cov).info
+    q_ref = est.q_ref
+    t = est.t
+    run = FilterRun(segment, afm, variant, np.array([t]), x.copy(), info.copy(), q_ref.copy(), [], messages=messages)
+    t_nodes = [t]
+    nis_hist = []
+    n_restarts = 0
+    while t < segment.t_last - 1e-6:
+        t_next = next_f1_node(afm, x, q_ref, t, segment.t_last) if variant == "f1" else min(t + grid_s, segment.t_last)
+        restart = False
+        status = Status.OK
+        pairs, y, kvar = _step_data(segment, t, t_next)
+        try:
+            up, q_ref_next = _one_step(afm, variant, x, info, q_ref, t, t_next, segment.meas.t_s, pairs, y, kvar, kset, reject_sigma)
+        except (RuntimeError, ValueError) as exc:
+            up, status = None, Status.INTEGRATION_FAILED
+            messages.append(f"step {t:.0f}–{t_next:.0f} s: {exc}")
+        if up is not None and up.dof > 0:
+            nis_hist.append((up.nis, up.dof))
+        window = nis_hist[-kset.nis_window:]
+        diverged = False
+        if len(window) >= kset.nis_window:
+            nis_sum, dof_sum = sum(a for a, _ in window), sum(b for _, b in window)
+            diverged = nis_sum > chi2.ppf(0.999, dof_sum)
+        if up is None or diverged:
+            status = Status.DIVERGED if up is not None else status
+            if n_restarts >= max_restarts:
+                messages.append(f"at {t_next:.0f} s: {status}, restarts exhausted; stopping")
+                break
+            new = initial_estimate(segment, model, layout, t_next, prior_inflation=prior_inflation)
+            n_restarts += 1
+            if new is None:
+                messages.append(f"at {t_next:.0f} s: {status} and no batch solution to restart from; stopping")
+                break
+            messages.append(f"at {t_next:.0f} s: {status} (windowed NIS), restarted: {new.message}")
+            nis_hist.clear()
+            restart = True
+            if up is None:
+                up = _restart_update(afm, new, t, t_next)
+            # the next node starts from the batch solution, not from the filtered state
+            x_next, info_next, q_ref_next = new.x, inf.Gaussian.from_covariance(new.x, new.cov).info, new.q_ref
+            up = replace(up, state=inf.Gaussian(x=x_next, info=info_next))
+        rej = np.zeros(len(pairs[0]), bool)
+        if up.mask is not None and len(up.mask):
+            rej = ~up.mask.reshape(-1, 3).all(axis=1)
+        run.steps.append(FilterStep(t, t_next, q_ref, q_ref_next, up, pairs, rej, restart, status))
+        x, info, q_ref, t = up.x, up.info, q_ref_next, t_next
+        t_nodes.append(t)
+        if progress is not None:
+            progress(t - segment.t_first, segment.t_last - segment.t_first)
+    run.t_nodes = np.array(t_nodes)
+    return run
+
+
+def _restart_update(afm, new: Estimate0, t_a, t_b):
+    """A placeholder update for a step that could not be computed (its state is replaced)."""
+    g = inf.Gaussian.from_covariance(new.x, new.cov)
+    f = (lambda x: (x, np.eye(len(x))))
+    pred = inf.Prediction(state=g, A=np.eye(len(new.x)), prior=g, F=f, L=np.full(len(new.x), 1e-30), step=(t_a, t_b))
+    return inf.Update(state=g, prediction=pred, variant="restart", nis=0.0, dof=0, innovation=np.zeros(0), innovation_std=np.zeros(0),
+                      standardized=np.zeros(0), mask=np.zeros(0, bool), iterations=0, converged=False, status="restart", cost=0.0)
+
+
+def _one_step(afm: AttitudeFilterModel, variant, x, info, q_ref, t_a, t_b, seg_t, pairs, y, kvar, kset, reject_sigma):
+    """Predict and update one step, then re-centre; returns (update in the final chart of node n, its reference)."""
+    lay = afm.layout
+    sol_hat = afm.integrate(x, q_ref, t_a, t_b)
+    q_pred = quat.normalize(sol_hat.state(t_b)[0])
+    cache = {"x": x.copy(), "sol": sol_hat}
+
+    def transition_to(q_out):
+        def fn(xx):
+            sol = cache["sol"] if np.array_equal(xx, cache["x"]) else None
+            return afm.transition(xx, q_ref, t_a, t_b, q_out, sol=sol)
+        return fn
+
+    F = transition_to(q_pred)
+    L = process_noise(lay, kset, t_b - t_a)
+    pred = inf.predict(x, info, F, L, step=(t_a, t_b))
+    m = len(y)
+    if variant == "f1":
+        def G(xx):
+            g, jac, _ = afm.measurement_model(xx, q_pred, t_b, t_a, seg_t, pairs)
+            return g, jac
+        up = inf.update_f1(pred, y if m else None, G if m else None, kvar if m else None, reject_sigma=reject_sigma, step=(t_a, t_b))
+    else:
+        def G2(xx):
+            g, jac, _ = afm.measurement_model(xx, q_ref, t_a, t_b, seg_t, pairs)
+            return g, jac
+        up = inf.update_f2(None, None, y if m else None, F, G2 if m else None, L, kvar if m else None, prediction=pred,
+                           reject_sigma=reject_sigma, step=(t_a, t_b))
+    # re-centre node n on the estimate, and carry the step's prediction into the same chart
+    x_new, info_new, q_new, _ = afm.recentre(up.x, up.info, q_pred)
+    x_pred_new, jp = chart_change(lay, pred.x, q_pred, q_new)
+    jp_inv = np.linalg.inv(jp)
+    F_final = transition_to(q_new)
+    _, a_final = F_final(x)
+    l_final = jp @ np.diag(L) @ jp.T
+    pred_final = replace(pred, state=inf.Gaussian(x=x_pred_new, info=jp_inv.T @ pred.info @ jp_inv), A=a_final, F=F_final,
+                         L=l_final)
+    return replace(up, state=inf.Gaussian(x=x_new, info=info_new), prediction=pred_final), q_new
+
+
+def run_smoother(run: FilterRun) -> FilterRun:
+    """The nonlinear RTS smoother after a forward pass (METHODS.md §1c), in place; returns ``run``.
+
+    Steps after a restart are not smoothed across: the chain is smoothed piecewise between restarts.
+    """
+    pieces, cur = [], []
+    for k, st in enumerate(run.steps):
+        if st.restart and cur:
+            pieces.append(cur)
+            cur = []
+        cur.append(k)
+    if cur:
+        pieces.append(cur)
+    n = len(run.steps)
+    dim = run.afm.layout.dim
+    xs = np.empty((n + 1, dim))
+    cov = np.empty((n + 1, dim, dim))
+    iters = np.zeros(n + 1, int)
+    for piece in pieces:
+        ups = [run.steps[k].update for k in piece]
+        if run.steps[piece[0]].restart:
+            # the node before a restart is not linked to the restarted state: smooth from the restart on
+            ups = ups[1:]
+            k0 = piece[0] + 1
+            xs[piece[0] + 1] = run.steps[piece[0]].update.x
+            cov[piece[0] + 1] = run.steps[piece[0]].update.state.covariance()
+        else:
+            k0 = piece[0]
+        if not ups:
+            continue
+        sm = inf.smooth(ups)
+        xs[k0:k0 + len(ups) + 1] = sm.x
+        cov[k0:k0 + len(ups) + 1] = sm.cov
+        iters[k0:k0 + len(ups) + 1] = sm.iterations
+    run.smoothed = inf.Smoothed(x=xs, cov=cov, iterations=iters, converged=np.ones(n + 1, bool), cost=np.zeros(n + 1))
+    return run

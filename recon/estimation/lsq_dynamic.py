@@ -1,0 +1,313 @@
+"""Batch least squares over intervals of magnetometer data with the full motion model — the
+dissertation's "integral statistical method" (METHODS.md §1b, Φ (2)); method name ``lsq_dynamic``.
+
+On an interval [t0, t1] the reconstruction is the solution of the motion equations of
+:mod:`recon.dynamics` that minimises
+
+    Φ = Σ_s Σ_i { Σ_n [h_si(n) − ĥ_si(t_n)]² − N_s Δ_si² } / σ_s²,   Δ_si = mean_n [h_si(n) − ĥ_si(t_n)]   (2)
+
+with ĥ_s(t) = M_sᵀ G(t)ᵀ H(t) (:func:`recon.estimation.sensors.field_in_sensors`). The bias Δ of
+every sensor axis is eliminated analytically, so Φ is a sum of squares of *centred* residuals.
+With one sensor and σ = 1 this is exactly (2); several sensors enter with weights 1/σ_s².
+
+Unknowns z = (δφ, ω0, θ_free) (layout: :data:`recon.integrate.Z_ATTITUDE`, ``Z_OMEGA``,
+``Z_THETA``): δφ a body-frame rotation of the initial attitude about the current reference
+quaternion (three independent parameters, so the norm holds exactly), ω0 the initial absolute
+angular velocity and the torque parameters switched on in the parameter file. Model values and
+their derivatives at *every* sample time come from the DOP853 dense output of the motion
+equations and their variational equations (:mod:`recon.integrate`).
+
+Search, needing no knowledge of the motion (:func:`global_first_stage`): the kinematic
+candidates of :mod:`recon.estimation.first_stage`, each grown with the full dynamics on windows
+that double in length up to the interval; then Levenberg–Marquardt and Gauss–Newton on the whole
+interval with k·σ rejection (:mod:`recon.estimation.engine`). Along a chain of overlapping
+intervals (:func:`reconstruct`) each interval starts from the previous solution, evaluated at the
+new start, and falls back to the global stage when that fit is not ``ok``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import dynamics
+from .. import quaternion as quat
+from ..integrate import Z_ATTITUDE, Z_NAMES, Z_OMEGA, Z_THETA, Z_UNITS, integrate_attitude
+from .chain import Chain, interval_bounds, owners, stitched_state
+from .engine import Evaluation, IntervalFit, fit_with_rejection, refine, with_overrides
+from .first_stage import distinct_candidates, kinematic_candidates
+from .products import attitude_series, interval_series, interval_tables, sample_residuals
+from .sensors import Measurements, SensorModel, centred_residuals, field_in_sensors
+from .status import Status
+
+__all__ = ["METHOD", "DynamicModel", "InitialState", "DynamicProblem", "fit_interval", "global_first_stage", "reconstruct",
+           "product", "model_field"]
+
+METHOD = "lsq_dynamic"
+
+
+@dataclass(frozen=True)
+class DynamicModel:
+    """What the estimator knows of the satellite: the rigid body, the magnetometers, the initial
+    guesses of the torque parameters and which components of z are estimated."""
+
+    body: dynamics.RigidBody
+    sensors: SensorModel
+    theta_prior: np.ndarray  # (12,)
+    free: np.ndarray  # (18,) bool
+
+    @classmethod
+    def from_params(cls, params, sensors=None) -> DynamicModel:
+        """From a parameter file (path, dict or SatelliteParams); ``sensors`` defaults to ``use: true``."""
+        from ..params import load_params
+
+        params = load_params(params)
+        free = np.concatenate([np.ones(6, bool), np.asarray(params.theta_estimated(), bool)])
+        return cls(dynamics.RigidBody(params.inertia()), SensorModel.from_params(params, sensors),
+                   np.asarray(params.theta_prior(), float), free)
+
+
+@dataclass(frozen=True)
+class InitialState:
+    """A point of the search: attitude q0 and absolute rate ω0 [rad/s] at t0, torque parameters θ."""
+
+    t0: float
+    q0: np.ndarray
+    w0: np.ndarray
+    theta: np.ndarray
+
+    def updated(self, dz_full) -> InitialState:
+        """Multiplicative attitude update q_ref ⊗ exp(δφ/2), additive for the rest."""
+        q = quat.normalize(quat.multiply(self.q0, quat.from_rotation_vector(dz_full[Z_ATTITUDE])))
+        return InitialState(self.t0, q, self.w0 + dz_full[Z_OMEGA], self.theta + dz_full[Z_THETA])
+
+    def z(self) -> np.ndarray:
+        """z at the solution (δφ = 0 about q0)."""
+        return np.concatenate([np.zeros(3), self.w0, self.theta])
+
+
+def model_field(model: DynamicModel, solution, env, t_s, jacobian=False):
+    """ĥ (n, s, 3) [nT] in each sensor's frame at t_s; with ``jacobian`` also ∂ĥ/∂z (n, s, 3, 18)
+    (the chain rule ∂ĥ/∂q · ∂q/∂z through the variational equations)."""
+    q, _ = solution.state(t_s)
+    b_g = env.at(t_s)[3]
+    if not jacobian:
+        return field_in_sensors(model.sensors, q, b_g)
+    h, dh_dq = field_in_sensors(model.sensors, q, b_g, jacobian=True)
+    return h, np.einsum("nsik,nkz->nsiz", dh_dq, solution.sensitivity(t_s)[:, 0:4, :])
+
+
+@dataclass
+class DynamicProblem:
+    """Φ (2) on [t0, t1] for the :mod:`recon.estimation.engine`."""
+
+    model: DynamicModel
+    env: object
+    t0: float
+    t1: float
+    rtol: float = 1e-10
+
+    @property
+    def interval(self):
+        return self.t0, self.t1
+
+    def evaluate(self, point: InitialState, meas: Measurements, free, jacobian=True) -> Evaluation:
+        sol = integrate_attitude(self.model.body, self.env, point.t0, point.q0, point.w0, point.theta, self.t1,
+                                 sensitivities=jacobian, rtol=self.rtol, columns=free)
+        out = model_field(self.model, sol, self.env, meas.t_s, jacobian=jacobian)
+        h, jac = out if jacobian else (out, None)
+        r, jr, bias, res, valid = centred_residuals(self.model.sensors, meas, h, jac, free)
+        return Evaluation(r, jr, bias, res, valid, sol)
+
+    def step(self, point: InitialState, dz_full) -> InitialState:
+        return point.updated(dz_full)
+
+
+def fit_interval(model: DynamicModel, env, meas: Measurements, guess: InitialState, t1, settings=None, lm=True) -> IntervalFit:
+    """One interval from ``guess``: LM → GN with k·σ rejection and the verdict (engine)."""
+    settings = settings or _default_settings()
+    problem = DynamicProblem(model, env, guess.t0, t1, settings.rtol)
+    return fit_with_rejection(problem, meas, guess, settings, model.free, lm=lm)
+
+
+def _default_settings():
+    from ..params import LsqSettings
+
+    return LsqSettings()
+
+
+def _as_state(model, cand) -> InitialState:
+    return InitialState(cand.t0, cand.q0, cand.w0, model.theta_prior.copy())
+
+
+def global_first_stage(model: DynamicModel, env, meas: Measurements, t0, t1, settings=None):
+    """Global stage: kinematic candidates, each grown with the full dynamics on windows that
+    double in length up to the interval end. Returns (best InitialState at t0 or None, message).
+
+    A short first window can be ambiguous (the field turns little, and a uniform rotation about
+    another axis fits as well), a long one violates the uniform-rotation model; the candidates
+    of windows of 1, ½, 2 and 4 × ``first_window_s`` are tried in turn until one fits. The
+    windows start at the first sample of the interval (a telemetry gap may open it) and, when
+    none of those fits, at the first samples after one and two thirds of it; a solution found
+    from a later start is propagated back to t0 with the motion equations.
+    """
+    settings = settings or _default_settings()
+    has_data = meas.valid.any(axis=1)
+    t_data = meas.t_s[has_data]
+    if len(t_data) < 20:
+        return None, "too few samples for the first guess"
+
+    def field_greenwich(t_s):
+        return env.at(t_s)[3]
+
+    tried, best, best_rms = [], None, np.inf
+    for frac in (0.0, 1.0 / 3.0, 2.0 / 3.0):
+        i = np.searchsorted(t_data, t0 + frac * (t1 - t0))
+        if i >= len(t_data) or t1 - t_data[i] < 0.3 * (t1 - t0):
+            continue
+        ts = float(t_data[i])
+        for factor in (1.0, 0.5, 2.0, 4.0):
+            window = factor * settings.first_window_s
+            cands = distinct_candidates(kinematic_candidates(model.sensors, field_greenwich, meas, ts, window), tried)
+            tried += cands
+            guess, rms = _grow(model, env, meas, ts, t1, [_as_state(model, c) for c in cands], window, settings)
+            if guess is not None and rms < best_rms:
+                best, best_rms = guess, rms
+            if best_rms <= settings.bad_fit_factor:
+                break
+        if best_rms <= settings.bad_fit_factor:
+            break
+    if best is None:
+        return None, f"no candidate of {len(tried)} fits the interval"
+    if best.t0 > t0 + 1e-6:
+        try:
+            back = integrate_attitude(model.body, env, best.t0, best.q0, best.w0, best.theta, t0, sensitivities=False)
+        except (RuntimeError, ValueError) as exc:
+            return None, f"the solution from {best.t0 - t0:.0f} s could not be propagated back: {exc}"
+        q, w = back.state(t0)
+        best = InitialState(t0, quat.normalize(q), w, best.theta)
+    return best, f"global stage: weighted RMS {best_rms:.2f} after growing"
+
+
+def _grow(model, env, meas, t0, t1, starts, window_s, settings):
+    quick = with_overrides(settings, lm_max_iter=15, gn_max_iter=2)
+    theta_free = model.free.copy()
+    kin_free = theta_free.copy()
+    kin_free[Z_THETA] = False
+    best, best_rms = None, np.inf
+    for guess in starts:
+        t_w = 2.0 * window_s
+        ok = True
+        while True:
+            t_end = min(t0 + t_w, t1)
+            sub = meas.window(t0, t_end)
+            # torque parameters join once the window is long enough to feel them
+            free = theta_free if (t_end - t0) >= 2400.0 else kin_free
+            fit = refine(DynamicProblem(model, env, guess.t0, t_end, quick.rtol), sub, guess, quick, free)
+            if fit.solution is None:
+                ok = False
+                break
+            guess = fit.point
+            rms = np.sqrt(fit.sigma2)
+            if rms > 3.0 * settings.bad_fit_factor:  # lost: next candidate
+                ok = False
+                break
+            if t_end >= t1:
+                break
+            t_w *= 2.0
+        if ok and rms < best_rms:
+            best, best_rms = guess, rms
+            if rms <= settings.bad_fit_factor:
+                break
+    return best, best_rms
+
+
+def reconstruct(telemetry, params=None, *, start=None, duration_s=None, sensors=None, interval_s=None, overlap_s=None,
+                global_every_interval=False, settings=None, progress=None) -> Chain:
+    """Batch least squares on a chain of overlapping intervals.
+
+    Parameters
+    ----------
+    telemetry : Segment, path or xarray.Dataset
+        A prepared :class:`~recon.estimation.segment.Segment`, or telemetry (with ``params``,
+        ``start``, ``duration_s`` and ``sensors`` passed to :func:`~recon.estimation.segment.prepare`).
+    interval_s, overlap_s : float, optional
+        Interval length and overlap [s]; ``methods.lsq`` of the parameter file when None.
+    global_every_interval : bool
+        Solve every interval from the global stage alone (to measure how often it converges
+        without help) instead of starting from the predecessor.
+    progress : callable(k, n, fit), optional
+        Called after each interval.
+    """
+    from .segment import Segment, prepare
+
+    seg = telemetry if isinstance(telemetry, Segment) else prepare(telemetry, params, start=start, duration_s=duration_s,
+                                                                   sensors=sensors)
+    lsq_cfg = seg.params.methods.lsq
+    settings = settings or lsq_cfg
+    interval_s = float(interval_s or lsq_cfg.interval_s)
+    overlap_s = float(overlap_s if overlap_s is not None else lsq_cfg.overlap_s)
+    if seg.t_last - seg.t_first < 0.1 * interval_s:
+        raise ValueError(f"the selected span ({seg.t_last - seg.t_first:.0f} s) is too short for intervals of {interval_s:.0f} s")
+    model = DynamicModel.from_params(seg.params, seg.sensors.sensors)
+    bounds = interval_bounds(seg.t_first, seg.t_last, interval_s, overlap_s)
+    fits, envs = [], []
+    prev = None
+    for k, (a, b) in enumerate(bounds):
+        meas = seg.meas.window(a, b)
+        env = seg.make_env(a, b)
+        envs.append(env)
+        fit = None
+        if prev is not None and prev.ok and not global_every_interval:
+            q, w = prev.state(a)
+            fit = fit_interval(model, env, meas, InitialState(a, quat.normalize(q), w, prev.point.theta.copy()), b, settings)
+        if fit is None or not fit.ok:
+            if meas.n_usable_times() < settings.min_samples:
+                fit = IntervalFit(t0=a, t1=b, status=Status.TOO_FEW_SAMPLES, free=model.free.copy(),
+                                  message="too few samples for the interval")
+            else:
+                guess, msg = global_first_stage(model, env, meas, a, b, settings)
+                if guess is None:
+                    fit = IntervalFit(t0=a, t1=b, status=Status.NOT_CONVERGED, free=model.free.copy(), message=msg)
+                else:
+                    fit = fit_interval(model, env, meas, guess, b, settings)
+                    fit.message = (fit.message + "; " if fit.message else "") + msg
+            fit.global_stage = True
+        fits.append(fit)
+        prev = fit
+        if progress is not None:
+            progress(k, len(bounds), fit)
+    return Chain(seg, model, fits, bounds, envs, method=METHOD, builder=product)
+
+
+def product(chain: Chain, *, step_s=10.0):
+    """The ``lsq_dynamic`` product (CONVENTIONS): the stitched series on a uniform grid, the
+    per-interval series, per-interval estimates with covariances and fit statistics, overlap
+    mismatches, and the residuals and rejection flags of every magnetometer sample."""
+    import xarray as xr
+
+    from ..epochs import at_seconds
+
+    seg, model, fits, epoch = chain.segment, chain.model, chain.fits, chain.epoch
+    tel = seg.telemetry
+    t_a, t_b = chain.bounds[0][0], chain.bounds[-1][1]
+    t = np.arange(t_a, t_b + 1e-9, step_s)
+    q, w, sa, sw, _ = stitched_state(fits, chain.bounds, t)
+    data = attitude_series(t, q, w, sa, sw, chain.orbit, label="stitched")
+    data["interval_index"] = ("time", owners(chain.bounds, t).astype(np.int16),
+                              {"long_name": "interval whose solution the stitched series uses"})
+    res, in_seg = sample_residuals(tel, epoch, t_a, t_b, model.sensors.sensors, lambda ts: owners(chain.bounds, ts), fits,
+                                   lambda k, ts: model_field(model, fits[k].solution, chain.envs[k], ts), chain.meas.t_s)
+    data.update(res)
+    data.update(interval_tables(fits, epoch, model.sensors.n_sensors, Z_NAMES, lambda f: f.point.z(), lambda f: f.point.q0))
+    data.update(interval_series(fits, epoch, chain.bounds, t_a, step_s, data["quaternion"][1]))
+    names = [str(s) for s in tel["sensor"].values]
+    ds = xr.Dataset(data, coords={"time": at_seconds(t, epoch), "component": ["q0", "q1", "q2", "q3"], "axis": ["x", "y", "z"],
+                                  "time_mag": tel["time_mag"].values, "sensor": names, "sensor_used": list(model.sensors.sensors),
+                                  "interval": np.arange(len(fits)), "parameter": list(Z_NAMES), "parameter2": list(Z_NAMES)},
+                    attrs={"epoch": np.datetime_as_string(epoch), "sensors_used": " ".join(model.sensors.sensors)})
+    ds["estimate"].attrs["long_name"] = "z at the interval start: dphi (0 at the solution), omega0, theta"
+    ds["parameter"].attrs["units"] = " ".join(Z_UNITS)
+    return ds.isel(time_mag=np.flatnonzero(in_seg))
+

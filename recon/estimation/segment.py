@@ -1,0 +1,135 @@
+"""Problem set-up, done once before any estimator: telemetry → measurements, orbit and
+environment on the selected span.
+
+:func:`prepare` takes paths or loaded objects and returns a :class:`Segment`: the parameter file,
+the validated telemetry, the epoch (the time origin of every float time in it), the span, the
+magnetometer model and samples of the sensors used, the rate-sensor samples, the orbit, and a
+factory of environments (orbit, density, IGRF splines) for sub-intervals. Every estimator starts
+from a Segment.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .sensors import Measurements, RateMeasurements, RateSensor, SensorModel
+
+__all__ = ["Segment", "prepare", "telemetry_orbit", "environment_factory"]
+
+
+@dataclass
+class Segment:
+    """A span of telemetry ready for estimation (float times are seconds from ``epoch``)."""
+
+    params: object  # recon.params.SatelliteParams
+    telemetry: object = field(repr=False)  # validated xarray Dataset
+    epoch: np.datetime64
+    t_first: float
+    t_last: float
+    sensors: SensorModel
+    meas: Measurements = field(repr=False)
+    orbit: object = field(repr=False)
+    make_env: object = field(repr=False)  # (t0, t1) -> Environment
+    rate_sensor: RateSensor = None
+    gyro: RateMeasurements = field(default=None, repr=False)
+
+    def seconds(self, times) -> np.ndarray:
+        """Float seconds from the epoch of datetimes (datetime64, ISO strings or datetime)."""
+        from ..epochs import seconds_since
+
+        return seconds_since(np.asarray(times, dtype="datetime64[ns]"), self.epoch)
+
+    def times(self, t_s) -> np.ndarray:
+        """UTC datetime64 of float seconds from the epoch."""
+        from ..epochs import at_seconds
+
+        return at_seconds(np.asarray(t_s, float), self.epoch)
+
+
+def telemetry_orbit(tel, epoch):
+    """The orbit of a telemetry set: its Greenwich ephemeris if present, else its TLE."""
+    from ..epochs import seconds_since
+    from ..orbit import Ephemeris, TLEOrbit
+
+    if "position" in tel and "velocity" in tel:
+        return Ephemeris(epoch, seconds_since(tel["time_orbit"].values, epoch), tel["position"].values, tel["velocity"].values)
+    if "tle_line1" in tel.attrs:
+        return TLEOrbit(tel.attrs["tle_line1"], tel.attrs["tle_line2"], epoch)
+    raise ValueError("the telemetry carries neither position/velocity nor TLE attributes: no orbit")
+
+
+def environment_factory(params, orbit, epoch, t_span):
+    """f(t0, t1) → Environment with the estimator's atmosphere and IGRF on [t0, t1].
+
+    ``atmosphere.model`` in the parameter file: GOST R 25645.166-2004 (the dissertation's model,
+    the default) or NRLMSIS 2.1. On our simulated flights NRLMSIS *is* the truth atmosphere, so
+    every accuracy figure we quote uses GOST; the option is for real data. ``atmosphere.indices``
+    overrides the historical indices: {f107, f81, kp} for GOST, {f107, f107a, ap} for NRLMSIS.
+    """
+    from ..environment import Environment
+    from ..orbit import gost_density_function
+    from ..params import load_params
+
+    atm = load_params(params).atmosphere
+    indices = atm.indices
+    name = str(atm.model).lower()
+    if name.startswith("gost"):
+        rho = gost_density_function(epoch, t_span, indices)
+    elif "msis" in name:
+        from .. import msis
+
+        def rho(r, times):
+            return msis.density(r, times, indices)
+    else:
+        raise ValueError(f"atmosphere.model {atm.model!r}: use 'GOST R 25645.166-2004' or 'NRLMSIS 2.1'")
+
+    def make(t0, t1):
+        return Environment.from_orbit(orbit, t0, t1, density=rho, field=True, step_s=20.0, margin_s=60.0)
+
+    return make
+
+
+def prepare(telemetry, params, *, start=None, duration_s=None, sensors=None) -> Segment:
+    """Set up a span of telemetry for estimation.
+
+    Parameters
+    ----------
+    telemetry : path or xarray.Dataset
+        A telemetry file (read and validated by :func:`recon.io.read_telemetry`) or a validated Dataset.
+    params : path or SatelliteParams
+        The satellite's parameter file.
+    start : datetime-like, optional
+        Start of the span (UTC; ISO string, ``datetime`` or ``datetime64``); the first
+        magnetometer sample when None. It is also the epoch of every float time.
+    duration_s : float, optional
+        Length of the span [s]; the rest of the data when None.
+    sensors : list of str, optional
+        Magnetometers to use; those with ``use: true`` when None.
+    """
+    from ..epochs import as_datetime64
+    from ..io import read_telemetry
+    from ..params import load_params
+
+    params = load_params(params)
+    tel = telemetry if hasattr(telemetry, "data_vars") else read_telemetry(telemetry, params)
+    times = tel["time_mag"].values
+    epoch = as_datetime64(times[0] if start is None else start)
+    if duration_s is not None and not float(duration_s) > 0:
+        raise ValueError(f"duration_s must be positive (or None for all the data), got {duration_s}")
+    if epoch > times[-1]:
+        raise ValueError(f"start {epoch} is after the last magnetometer sample {times[-1]}")
+    sensor_model = SensorModel.from_params(params, sensors)
+    meas = Measurements.from_telemetry(tel, sensor_model.sensors, epoch)
+    t_first = max(0.0, float(meas.t_s[0]))
+    t_last = float(meas.t_s[-1]) if duration_s is None else min(float(meas.t_s[-1]), t_first + float(duration_s))
+    keep = (meas.t_s >= t_first) & (meas.t_s <= t_last)
+    meas = Measurements(meas.t_s[keep], meas.h_nT[keep])
+    orbit = telemetry_orbit(tel, epoch)
+    make_env = environment_factory(params, orbit, epoch, (t_first - 60.0, t_last + 60.0))
+    gyro = RateMeasurements.from_telemetry(tel, epoch)
+    if gyro is not None:
+        gyro = gyro.window(t_first, t_last)
+    return Segment(params=params, telemetry=tel, epoch=epoch, t_first=t_first, t_last=t_last, sensors=sensor_model, meas=meas,
+                   orbit=orbit, make_env=make_env, rate_sensor=RateSensor.from_params(params), gyro=gyro)
