@@ -9,7 +9,9 @@ together in one :class:`ParameterError` naming the file and the dotted key path 
       magnetometers.M1.sensor_to_bdy: unknown key (did you mean 'sensor_to_body'?)
       methods.lsq.interval_s: must be > 0, got -6200.0
 
-A key the schema does not know is an error, never silently ignored. The defaults of every
+A key the schema does not know is an error, never silently ignored; so is a key given twice
+in the YAML (PyYAML alone keeps the last one). A missing file raises
+:class:`ParameterFileNotFoundError`, which is also a ``FileNotFoundError``. The defaults of every
 optional key live here, in this module, and nowhere else; the loaded object records which keys
 were filled from them (:attr:`SatelliteParams.defaulted`) and keeps the file's text for the
 provenance of the products (:attr:`SatelliteParams.source_text`).
@@ -125,9 +127,9 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PrivateAttr,
 
 from .paths import resolve
 
-__all__ = ["ParameterError", "SatelliteParams", "load_params", "Magnetometer", "Gyro", "Aerodynamics", "Gyrostatic", "Dipole",
-           "ConstantTorque", "Atmosphere", "LsqSettings", "MagnetometerPairSettings", "ProcessNoise", "KalmanSettings",
-           "KinematicSettings", "Methods", "Simulation", "SimSensor", "SimGyro", "SimGaps"]
+__all__ = ["ParameterError", "ParameterFileNotFoundError", "SatelliteParams", "load_params", "Magnetometer", "Gyro",
+           "Aerodynamics", "Gyrostatic", "Dipole", "ConstantTorque", "Atmosphere", "LsqSettings", "MagnetometerPairSettings",
+           "ProcessNoise", "KalmanSettings", "KinematicSettings", "Methods", "Simulation", "SimSensor", "SimGyro", "SimGaps"]
 
 _CONFIG = ConfigDict(extra="forbid", frozen=True)
 ORTHOGONALITY_TOL = 1e-6  # max |MᵀM − I| of a mounting matrix
@@ -240,10 +242,10 @@ def _rotation(v):
         shape = ""
         try:
             a = np.asarray(v, float)
-            shape = f" a {'×'.join(str(s) for s in a.shape)} array" if a.ndim else ""
+            shape = f" a {a.shape[0]}×{a.shape[1]} matrix" if a.ndim == 2 else ""
         except (TypeError, ValueError):
             pass
-        raise ValueError(f"must be a 3×3 matrix (3 rows of 3 numbers), got{shape or ''} {_show(v)}")
+        raise ValueError(f"must be a 3×3 matrix (3 rows of 3 numbers), got{shape} {_show(v)}")
     m = np.array(v, float)
     if not np.isfinite(m).all():
         raise ValueError("must be finite")
@@ -452,7 +454,11 @@ class KalmanSettings(BaseModel):
     model_config = _CONFIG
     grid_s_f2: PositivePair = (200.0, 500.0)  #: the filter's two grid steps [s]
     process_noise: ProcessNoise = ProcessNoise()  #: random-walk densities per block
-    nis_window: Int = Field(20, ge=1)  #: samples in the normalised-innovation-squared check
+    nis_window: Int = Field(20, ge=1)  #: steps with data in the windowed normalised-innovation-squared (NIS) test
+    #: divergence: the windowed NIS per degree of freedom above this ratio *and* beyond its 99.9 % χ² quantile.
+    #: The χ² band alone is far too tight with thousands of degrees of freedom when the noise figures are
+    #: approximate (misalignment, quantisation, model error raise NIS/dof to ~1.1 on healthy runs)
+    divergence_nis_ratio: Num = Field(3.0, gt=1)
     innovation_reject_sigma: Num = Field(5.0, gt=0)  #: innovation rejection threshold [σ]
 
 
@@ -683,8 +689,11 @@ class SatelliteParams(BaseModel):
         obj._path = None if path is None else Path(path)
         obj._source_text = source_text if source_text is not None else yaml.safe_dump(obj.to_dict(include_defaults=False),
                                                                                       sort_keys=False, allow_unicode=True)
-        obj._defaulted = tuple(_defaulted(obj))
         return obj
+
+    def model_post_init(self, context, /):
+        """Record the keys filled from defaults (however the object was built)."""
+        self._defaulted = tuple(_defaulted(self))
 
     @classmethod
     def from_yaml(cls, path) -> SatelliteParams:
@@ -715,7 +724,7 @@ class SatelliteParams(BaseModel):
         except (OSError, UnicodeDecodeError) as e:
             raise ParameterError(name, [("", f"cannot be read: {e}")]) from None
         try:
-            data = yaml.load(text, Loader=_Loader)  # noqa: S506 — a SafeLoader that also rejects duplicate keys
+            data = yaml.load(text, Loader=_Loader)  # a SafeLoader that also rejects duplicate keys
         except yaml.MarkedYAMLError as e:
             mark = e.problem_mark or e.context_mark
             where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""

@@ -176,6 +176,9 @@ def test_accessors_and_api(tmp_path):
     # numpy input (the estimators' tests build dicts with arrays)
     q = SatelliteParams.from_dict({**MINIMAL, "gyro": {"sensor_to_body": np.eye(3)}, "inertia_kgm2": np.array([1.0, 2.0, 2.5])})
     assert q.gyro.sensor_to_body == tuple(map(tuple, np.eye(3))) and q.source_text.startswith("satellite: Test")
+    # built directly by pydantic: still records the defaults, but keeps no text or path
+    r = SatelliteParams.model_validate(MINIMAL)
+    assert r.defaulted == SatelliteParams.from_dict(MINIMAL).defaulted and r.source_text is None and r.path is None
 
 
 def test_every_model_forbids_extra_keys_and_is_frozen():

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
-from recon import dynamics, frames, io, motion, simulate
+from recon import frames, io, motion, simulate
 from recon.epochs import seconds_since
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,9 +79,13 @@ def test_bad_gyro_mode(tmp_path):
 @pytest.mark.slow
 def test_whole_m3_flight_rates_and_energy():
     """Published M-3: very small rates at the start, ~0.5 °/s long axis and ~0.18 °/s transverse
-    at the end. Energy balance: the kinetic energy changes exactly by the work of the torques
-    (ΔT = ∫ ω·M dt, M = I ω̇ + ω × (I ω + k) from the model), and the constant body torque,
-    which spins the capsule up, does most of that work."""
+    at the end. Energy balance: T = ½ ωᵀ I ω changes by the work ∫ ω·M dt of the torques, with M
+    computed here from their formulas (gravity gradient 3μ/|r|⁵ r_b × I r_b, aerodynamic
+    ρ |v| v_b × p, magnetic m × B_b, constant M0), the environment rotated into the body with
+    scipy. The gyrostatic term does no work (ω·(ω × k) = 0), so it has no place in the balance.
+    The constant body torque, which spins the capsule up, does most of that work."""
+    from scipy.spatial.transform import Rotation
+
     _, truth, tr = simulate.simulate(ROOT / "params" / "foton_m3.yaml")
     w1, wt, ang, t = _summary(truth)
     first, last = t < 6 * 3600, t > t[-1] - 6 * 3600
@@ -91,21 +95,26 @@ def test_whole_m3_flight_rates_and_energy():
     assert np.hypot(w1[first].mean(), wt[first].mean()) < 0.1
     assert 0.4 <= w1[last].mean() <= 0.7
     assert 0.12 <= wt[last].mean() <= 0.24
-    inertia = tr.body.inertia_kgm2
+    mu = 3.986004415e14
+    inertia = np.asarray(tr.body.inertia_kgm2, float)
+    p, _k, m, m0 = np.split(np.asarray(tr.theta, float), 4)
     ts = np.arange(0.0, t[-1], 5.0)
     q, w = tr.attitude.state(ts)
-    power, power_m0 = np.empty(len(ts)), w @ tr.theta[9:12]
-    k = tr.theta[3:6]
-    for i in range(len(ts)):
-        wdot = dynamics.rhs(ts[i], np.concatenate([q[i], w[i]]), tr.theta, tr.body, tr.environment)[4:7]
-        power[i] = w[i] @ (inertia * wdot + np.cross(w[i], inertia * w[i] + k))
-    energy = dynamics.kinetic_energy(w, inertia)
-    work = np.trapezoid(power, ts)
-    work_m0 = np.trapezoid(power_m0, ts)
-    print(f"kinetic energy {energy[0]:.2e} → {energy[-1]:.3f} J; work of all torques {work:.4f} J, "
-          f"of the constant torque {work_m0:.3f} J ({work_m0 / work:.0%})")
-    assert abs(energy[-1] - energy[0] - work) < 1e-3 * abs(work)
-    assert 0.5 < work_m0 / work < 1.5
+    r_g, v_g, rho, b_g = tr.environment.at(ts)
+    to_body = Rotation.from_quat(q[:, [1, 2, 3, 0]]).inv()  # q scalar first, body → Greenwich; scipy is scalar-last
+    r_b, v_b, b_b = to_body.apply(r_g), to_body.apply(v_g), to_body.apply(b_g * 1e-9)
+    torques = {"gravity gradient": 3 * mu / np.linalg.norm(r_g, axis=-1)[:, None] ** 5 * np.cross(r_b, inertia * r_b),
+               "aerodynamic": (rho * np.linalg.norm(v_g, axis=-1))[:, None] * np.cross(v_b, p),
+               "magnetic": np.cross(m, b_b),
+               "constant": np.broadcast_to(m0, w.shape)}
+    works = {name: np.trapezoid(np.sum(w * torque, -1), ts) for name, torque in torques.items()}
+    work = sum(works.values())
+    energy = 0.5 * np.sum(inertia * w**2, -1)
+    print(f"kinetic energy {energy[0]:.3e} → {energy[-1]:.4f} J, ΔT = {energy[-1] - energy[0]:.5f} J; work of all torques "
+          f"{work:.5f} J (mismatch {(energy[-1] - energy[0] - work) / work:.1e} relative); "
+          + ", ".join(f"{name} {x:.4g} J" for name, x in works.items()) + f"; constant torque {works['constant'] / work:.0%}")
+    assert abs(energy[-1] - energy[0] - work) <= 1e-3 * abs(work)
+    assert 0.5 < works["constant"] / work < 1.5
 
 
 def test_truth_interpolates_to_a_thousandth_of_a_degree():

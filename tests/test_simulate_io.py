@@ -50,8 +50,8 @@ def test_noiseless_measurements_equal_rotated_model_field():
         mount = Rotation.from_rotvec(cfg["simulation"]["sensors"][sid]["misalignment_deg"], degrees=True).as_matrix() @ nominal
         expect = b_body @ mount  # v_sensor = M_trueᵀ v_body, row-wise
         worst = max(worst, np.abs(tel.mag.values[:, k] - expect).max())
-    print(f"\nnoiseless readings vs independent M_trueᵀ R(q)ᵀ B (ppigrf, scipy): {len(t)} samples × {tel.sizes['sensor']} sensors, "
-          f"max difference {worst:.2e} nT")
+    print(f"\nnoiseless readings vs independent M_trueᵀ R(q)ᵀ B (ppigrf, scipy): {len(t)} samples × "
+          f"{tel.sizes['sensor']} sensors, max difference {worst:.2e} nT")
     assert worst <= 1e-3, worst  # nT; |B| ≈ 2–5e4 nT
 
 

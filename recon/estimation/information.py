@@ -865,6 +865,7 @@ def update_f2(
     reject_sigma: float | None = None,
     options: GaussNewtonOptions = GaussNewtonOptions(),  # noqa: B008 - frozen, immutable
     step: Any = None,
+    composed: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None = None,
 ) -> Update:
     """Update variant f2, expressed at t_{n-1}: x*_{n-1} = argmin f2, x̂_n = F_n(x*_{n-1}).
 
@@ -893,6 +894,11 @@ def update_f2(
     options : GaussNewtonOptions
     step : optional
         Label for messages.
+    composed : callable, optional
+        ``composed(x) -> (G̃_n(x), U, F_n(x), A)``: the measurement model of the state at t_{n-1}
+        evaluated in one go (one forward integration for the attitude filter), instead of
+        G_n(F_n(x)); then ``G`` is not called (pass None) and B at x'_n for the innovations is
+        U A^{-1} at x̂_{n-1}.
 
     Returns
     -------
@@ -904,11 +910,19 @@ def update_f2(
     F = prediction.F if F is None else F
     L = prediction.L if L is None else L
     step = prediction.step if step is None else step
+    prior, pred, A0 = prediction.prior, prediction.state, prediction.A
+    n = prior.dim
+    if composed is not None:
+        g_hat, u_hat, _, a_hat = composed(prior.x)
+        # B at x'_n = F_n(x̂_{n-1}):  U = B A  ⇒  B = U A^{-1}
+        b_hat = _lu_solve_transposed(_lu(a_hat, "A_n = dF_n/dx", step), np.ascontiguousarray(np.asarray(u_hat, float).T)).T
+
+        def G(x, g_hat=g_hat, b_hat=b_hat):  # G_n, known at x'_n only: all the innovations need
+            return g_hat, b_hat
+
     y, noise = _measurements(y, G, K, step)
     if noise is None:
         return _no_update(prediction, "f2", step)
-    prior, pred, A0 = prediction.prior, prediction.state, prediction.A
-    n = prior.dim
     lnoise = _Noise.of(L, n, "L_n (process-noise covariance)", step)
 
     inn = _innovations(pred, y, G, noise, reject_sigma, step)
@@ -923,6 +937,9 @@ def update_f2(
     C = _sym(prior.info - W.T @ W)
 
     def residual(x):
+        if composed is not None:
+            g, U, fx, A = composed(x)
+            return inn.noise.whiten(inn.y - np.asarray(g, float)[inn.keep]), inn.noise.whiten(np.asarray(U, float)[inn.keep]), (fx, A)
         # G̃_n(x) = G_n(F_n(x)),   U = ∂G̃_n/∂x = B(F_n(x)) A(x)
         fx, A = _call_model(F, x, n, "F_n", step)
         g, B = _call_model(inn.G, fx, inn.dof, "G_n", step)

@@ -46,8 +46,9 @@ prior uses the same data as the first filter steps).
 
 Outliers: samples whose standardised innovation exceeds ``methods.kalman.innovation_reject_sigma``
 are dropped from the update, flagged and counted. Divergence: the NIS summed over the last
-``nis_window`` steps with data beyond its 99.9 % χ² quantile flags the node ``diverged`` and the
-filter restarts from a batch solution on the next interval (:func:`initial_estimate` at that time).
+``nis_window`` steps with data beyond its 99.9 % χ² quantile *and* above ``divergence_nis_ratio``
+times its degrees of freedom flags the node ``diverged`` and the filter restarts from a batch
+solution on the next interval (:func:`initial_estimate` at that time).
 """
 
 from __future__ import annotations
@@ -67,6 +68,8 @@ from .status import Status
 __all__ = ["FilterLayout", "AttitudeFilterModel", "FilterRun", "initial_estimate", "run_filter", "run_smoother", "next_f1_node"]
 
 F1_MIN_STEP_S, F1_MAX_STEP_S = 50.0, 100.0
+#: Gauss–Newton stops when the step is below 0.01 σ in the metric of the cost's Hessian (as the batch LSQ's step_tol)
+GN_OPTIONS = inf.GaussNewtonOptions(rtol=0.0, atol=1e-2, max_iter=30)
 
 
 @dataclass(frozen=True)
@@ -387,7 +390,7 @@ def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=N
         diverged = False
         if len(window) >= kset.nis_window:
             nis_sum, dof_sum = sum(a for a, _ in window), sum(b for _, b in window)
-            diverged = nis_sum > chi2.ppf(0.999, dof_sum)
+            diverged = nis_sum > chi2.ppf(0.999, dof_sum) and nis_sum > kset.divergence_nis_ratio * dof_sum
         if up is None or diverged:
             status = Status.DIVERGED if up is not None else status
             if n_restarts >= max_restarts:
@@ -448,13 +451,16 @@ def _one_step(afm: AttitudeFilterModel, variant, x, info, q_ref, t_a, t_b, seg_t
         def G(xx):
             g, jac, _ = afm.measurement_model(xx, q_pred, t_b, t_a, seg_t, pairs)
             return g, jac
-        up = inf.update_f1(pred, y if m else None, G if m else None, kvar if m else None, reject_sigma=reject_sigma, step=(t_a, t_b))
+        up = inf.update_f1(pred, y if m else None, G if m else None, kvar if m else None, reject_sigma=reject_sigma, step=(t_a, t_b), options=GN_OPTIONS)
     else:
-        def G2(xx):
-            g, jac, _ = afm.measurement_model(xx, q_ref, t_a, t_b, seg_t, pairs)
-            return g, jac
-        up = inf.update_f2(None, None, y if m else None, F, G2 if m else None, L, kvar if m else None, prediction=pred,
-                           reject_sigma=reject_sigma, step=(t_a, t_b))
+        def composed(xx):
+            # G̃_n = G_n ∘ F_n in one forward integration from t_{n-1}: the samples and the state at t_n
+            g, jac, sol = afm.measurement_model(xx, q_ref, t_a, t_b, seg_t, pairs)
+            fx, a = afm.transition(xx, q_ref, t_a, t_b, q_pred, sol=sol)
+            return g, jac, fx, a
+        up = inf.update_f2(None, None, y if m else None, F, None, L, kvar if m else None, prediction=pred,
+                           reject_sigma=reject_sigma, step=(t_a, t_b), composed=composed if m else None,
+                           options=GN_OPTIONS)
     # re-centre node n on the estimate, and carry the step's prediction into the same chart
     x_new, info_new, q_new, _ = afm.recentre(up.x, up.info, q_pred)
     x_pred_new, jp = chart_change(lay, pred.x, q_pred, q_new)
@@ -497,7 +503,7 @@ def run_smoother(run: FilterRun) -> FilterRun:
             k0 = piece[0]
         if not ups:
             continue
-        sm = inf.smooth(ups)
+        sm = inf.smooth(ups, options=GN_OPTIONS)
         xs[k0:k0 + len(ups) + 1] = sm.x
         cov[k0:k0 + len(ups) + 1] = sm.cov
         iters[k0:k0 + len(ups) + 1] = sm.iterations
