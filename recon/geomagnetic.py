@@ -63,7 +63,11 @@ def igrf_greenwich(r_greenwich_m, times, max_degree: int = 13) -> np.ndarray:
         br, bt, bp = ppigrf.igrf_gc(rad / 1e3, np.degrees(theta), np.degrees(phi), dates, max_degree=max_degree)
     b_knots = _spherical_to_greenwich(br, bt, bp, theta, phi)  # (n_knots, n_points, 3)
     seg = np.clip(np.searchsorted(knots, years, side="right") - 1, 0, len(knots) - 2)
-    w = ((years - knots[seg]) / (knots[seg + 1] - knots[seg]))[:, None]
+    # ppigrf interpolates linearly in time (not in decimal year, which is not linear in time across
+    # years of different length): weights from the datetimes themselves
+    t_ns = np.broadcast_to(np.asarray(times, dtype="datetime64[ns]"), r.shape[:-1]).ravel().astype(np.int64).astype(float)
+    k_ns = np.array([np.datetime64(d, "ns") for d in dates]).astype(np.int64).astype(float)
+    w = ((t_ns - k_ns[seg]) / (k_ns[seg + 1] - k_ns[seg]))[:, None]
     idx = np.arange(len(flat))
     b = (1 - w) * b_knots[seg, idx] + w * b_knots[seg + 1, idx]
     return b.reshape(r.shape)

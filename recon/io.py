@@ -231,8 +231,24 @@ def compression(ds: xr.Dataset, float32: tuple = ()) -> dict:
     return enc
 
 
-def write_product(ds: xr.Dataset, out_dir, method: str, *, params_path=None, input_path=None) -> Path:
-    """Write ``<out_dir>/<method>.nc`` with provenance attributes, atomically."""
+def write_product(ds: xr.Dataset, out_dir, method: str, *, params=None, params_path=None, input_path=None) -> Path:
+    """Write ``<out_dir>/<method>.nc`` with provenance attributes, atomically.
+
+    Parameters
+    ----------
+    params : SatelliteParams, path or mapping, optional
+        The parameter file the product was made with (:func:`recon.params.load_params`).
+    params_path : path, optional
+        The parameter file's path (the older keyword; loaded when ``params`` is not given, and
+        recorded as ``params_file`` when given).
+    input_path : path, optional
+        The telemetry file (its name and SHA-256 are recorded).
+
+    With either, the attributes ``params`` (the file's YAML text), ``params_file`` (its path,
+    ``<dict>`` for parameters built in memory) and ``params_defaulted`` (the comma-separated key
+    paths filled from the schema's defaults, :attr:`SatelliteParams.defaulted`; empty when none)
+    state what the product was made with.
+    """
     ds = ds.copy()
     ds.attrs.update({
         "method": method,
@@ -241,9 +257,19 @@ def write_product(ds: xr.Dataset, out_dir, method: str, *, params_path=None, inp
         "git_commit": git_commit(),
         "created": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
     })
-    if params_path is not None:
-        ds.attrs["params_file"] = str(params_path)
-        ds.attrs["params"] = Path(params_path).read_text()
+    if params is not None or params_path is not None:
+        import yaml
+
+        from .params import load_params
+
+        p = load_params(params if params is not None else params_path)
+        text = p.source_text
+        if text is None:  # built with the pydantic constructor rather than load_params / from_dict
+            text = yaml.safe_dump(p.to_dict(include_defaults=False), sort_keys=False, allow_unicode=True)
+        source = params_path if params_path is not None else p.path
+        ds.attrs["params_file"] = str(source) if source is not None else "<dict>"
+        ds.attrs["params"] = text
+        ds.attrs["params_defaulted"] = ", ".join(p.defaulted)
     if input_path is not None:
         ds.attrs["input_file"] = str(input_path)
         ds.attrs["input_sha256"] = sha256(input_path)

@@ -62,3 +62,16 @@ def per_interval(product: xr.Dataset, truth: xr.Dataset):
     a = np.array([rms(ang[own == k]) for k in range(n)])
     w = np.array([rms(dw[own == k]) for k in range(n)])
     return a, w
+
+
+def difference(a: xr.Dataset, b: xr.Dataset):
+    """RMS attitude angle [rad] and RMS |Δω| [rad/s] between two reconstruction products on the
+    times of ``a`` inside the span of ``b`` (``b`` interpolated as :func:`truth_at` does)."""
+    t = a["time"].values
+    tb = b["time"].values
+    sel = (t >= tb[0]) & (t <= tb[-1])
+    ok_b = np.all(np.isfinite(b["quaternion"].values), axis=1)
+    if not sel.any() or not ok_b.all():
+        b = b.isel(time=np.flatnonzero(ok_b))
+    ang, dw = errors(a.isel(time=np.flatnonzero(sel)), b)
+    return rms(ang), rms(dw)

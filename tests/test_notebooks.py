@@ -71,3 +71,54 @@ def test_ch1_lsq(tmp_path, short_telemetry):
     assert (tmp_path / "ch1_lsq_intervals.csv").exists()
     for name in ("ch1_fig1_lsq", "ch1_lsq_residuals", "ch1_lsq_evolution", "ch1_lsq_errors"):
         assert (tmp_path / "figures" / f"{name}.pdf").exists()
+
+
+MINIMAL_M3 = """\
+# only the CONVENTIONS minimum keys, with the Foton M-3 sensor ids and mountings (v_body = M v_sensor)
+satellite: Foton M-3 (minimal parameter file)
+inertia_kgm2: [3740.0, 7980.0, 7690.0]
+magnetometers:
+  M1: {sensor_to_body: [[1, 0, 0], [0, 1, 0], [0, 0, 1]], use: true}
+  M2: {sensor_to_body: [[0, -1, 0], [1, 0, 0], [0, 0, 1]], use: true}
+  M3: {sensor_to_body: [[0, 0, 1], [0, 1, 0], [-1, 0, 0]], use: true}
+  M4: {sensor_to_body: [[0, 0, 1], [0, 1, 0], [-1, 0, 0]], use: true}
+gyro:
+  sensor_to_body: [[1, 0, 0], [0, 1, 0], [0, 0, 1]]
+"""
+
+
+def _stdout(nb) -> str:
+    return "".join("".join(o["text"]) if isinstance(o["text"], list) else o["text"]
+                   for c in nb["cells"] if c["cell_type"] == "code"
+                   for o in c.get("outputs", []) if o.get("output_type") == "stream" and o.get("name") == "stdout")
+
+
+def test_notebooks_on_minimal_parameter_file(tmp_path, short_telemetry):
+    """Each notebook runs on a parameter file of only the required keys (no simulation section, no
+    methods, no torque blocks), says what was defaulted, and the products record it."""
+    import xarray as xr
+
+    from recon import load_params
+
+    params = tmp_path / "minimal.yaml"
+    params.write_text(MINIMAL_M3)
+    defaulted = load_params(params).defaulted
+    assert "methods.lsq" in defaulted and "simulation" not in defaulted
+    runs = [("00_models.ipynb", {"duration_s": 3000.0}), ("01_data.ipynb", {"duration_s": 7200.0}),
+            ("ch3_magnetometers.ipynb", {"duration_s": 7200.0}),
+            ("ch1_lsq.ipynb", {"duration_s": 3600.0, "interval_s": 1800.0, "fig1_intervals": 2})]
+    out = {}
+    for nb, extra in runs:  # in the order of `make reports`: ch1_lsq takes its sensors from ch3's product
+        out[nb] = _stdout(_run(nb, tmp_path, telemetry=short_telemetry, params=params, **extra))
+        assert "keys filled from the schema's defaults: " + ", ".join(defaulted) in out[nb], nb
+    assert "has no simulation section" in out["00_models.ipynb"]
+    assert "initial orbit state: the TLE of" in out["00_models.ipynb"]
+    for name in ("00_free_rotation", "01_truth_motion", "ch3_fig6_pair", "ch1_fig1_lsq", "ch1_lsq_evolution"):
+        assert (tmp_path / "figures" / f"{name}.pdf").exists(), name
+    for method in ("magnetometer_pair", "lsq_dynamic"):
+        with xr.open_dataset(tmp_path / f"{method}.nc") as ds:
+            assert ds.attrs["method"] == method
+            assert ds.attrs["params"] == MINIMAL_M3 and ds.attrs["params_file"] == str(params)
+            assert ds.attrs["params_defaulted"].split(", ") == defaulted
+    with xr.open_dataset(tmp_path / "lsq_dynamic.nc") as ds:
+        assert ds.sizes["interval"] >= 2 and {"quaternion", "omega", "residual"} <= set(ds.data_vars)

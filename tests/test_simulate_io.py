@@ -133,8 +133,12 @@ def test_units_are_converted(short_flight):
 
 
 def test_unknown_sensor_and_missing_file(tmp_path, short_flight):
-    with pytest.raises(io.TelemetryError, match="not in the parameter file"):
-        io.validate_telemetry(_base(short_flight), {"magnetometers": {"M1": {}}})
+    eye = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]
+    only_m1 = {"satellite": "test", "inertia_kgm2": [3740.0, 7980.0, 7690.0],  # a valid minimal file without M2, M3, M4
+               "magnetometers": {"M1": {"sensor_to_body": eye, "use": True}}, "gyro": {"sensor_to_body": eye}}
+    with pytest.raises(io.TelemetryError, match=r"not in the parameter file") as err:
+        io.validate_telemetry(_base(short_flight), only_m1)
+    assert "['M2', 'M3', 'M4']" in str(err.value) and "['M1']" in str(err.value)
     with pytest.raises(io.TelemetryError, match="does not exist"):
         io.read_telemetry(tmp_path / "nope.nc")
     (tmp_path / "empty.nc").write_bytes(b"")

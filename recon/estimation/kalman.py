@@ -47,7 +47,9 @@ prior uses the same data as the first filter steps).
 Outliers: samples whose standardised innovation exceeds ``methods.kalman.innovation_reject_sigma``
 are dropped from the update, flagged and counted. Divergence: the NIS summed over the last
 ``nis_window`` steps with data beyond its 99.9 % χ² quantile *and* above ``divergence_nis_ratio``
-times its degrees of freedom flags the node ``diverged`` and the filter restarts from a batch
+times its degrees of freedom, or more than half of the window's samples rejected by the innovation
+test (a filter that has lost the track rejects its data rather than showing a large NIS), flags the
+node ``diverged`` and the filter restarts from a batch
 solution on the next interval (:func:`initial_estimate` at that time).
 """
 
@@ -384,13 +386,16 @@ def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=N
         except (RuntimeError, ValueError) as exc:
             up, status = None, Status.INTEGRATION_FAILED
             messages.append(f"step {t:.0f}–{t_next:.0f} s: {exc}")
-        if up is not None and up.dof > 0:
-            nis_hist.append((up.nis, up.dof))
+        if up is not None and len(up.mask):
+            nis_hist.append((up.nis, up.dof, int((~up.mask).sum()), len(up.mask)))
         window = nis_hist[-kset.nis_window:]
         diverged = False
         if len(window) >= kset.nis_window:
-            nis_sum, dof_sum = sum(a for a, _ in window), sum(b for _, b in window)
-            diverged = nis_sum > chi2.ppf(0.999, dof_sum) and nis_sum > kset.divergence_nis_ratio * dof_sum
+            nis_sum, dof_sum = sum(a for a, *_ in window), sum(b for _, b, *_ in window)
+            n_rej, n_all = sum(w[2] for w in window), sum(w[3] for w in window)
+            # a filter that has lost the track rejects its data instead of showing a large NIS: count both
+            diverged = (dof_sum > 0 and nis_sum > chi2.ppf(0.999, dof_sum) and nis_sum > kset.divergence_nis_ratio * dof_sum) \
+                or n_rej > 0.5 * n_all
         if up is None or diverged:
             status = Status.DIVERGED if up is not None else status
             if n_restarts >= max_restarts:

@@ -59,6 +59,8 @@ def filter_product(run, *, step_s=10.0):
     w = np.full((len(t), 3), np.nan)
     sa = np.full((len(t), 3), np.nan)
     sw = np.full((len(t), 3), np.nan)
+    wdot = np.full((len(t), 3), np.nan)
+    body, env = run.afm.model.body, run.afm.env
     for k, sol in enumerate(sols):
         m = own == k
         if not m.any():
@@ -66,7 +68,12 @@ def filter_product(run, *, step_s=10.0):
         tk = np.clip(t[m], run.steps[k].t0, run.steps[k].t1)
         q[m], w[m] = sol.state(tk)
         sa[m], sw[m] = _state_sigma(run, sol, tk, x[k + 1], cov[k + 1])
+        # ω̇ from the motion equations along the step's curve, with the node's torque parameters
+        theta = run.afm.theta_full(x[k + 1])
+        wdot[m] = [dynamics.rhs(ti, np.concatenate([qi, wi]), theta, body, env)[4:7] for ti, qi, wi in zip(tk, q[m], w[m], strict=True)]
     data = attitude_series(t, q / np.linalg.norm(q, axis=1, keepdims=True), w, sa, sw, seg.orbit, label=run.method)
+    data["omega_dot"] = (("time", "axis"), wdot, {"units": "rad s-2", "long_name": "absolute angular acceleration in body axes, "
+                                                                              "from the motion equations along the series"})
     data["step_index"] = ("time", own.astype(np.int32), {"long_name": "filter step (t_{n-1}, t_n] whose curve gives the series"})
 
     class _Fit:  # what the residual builder needs of each step

@@ -1,0 +1,185 @@
+"""The attitude Kalman filter (f1, f2) and RTS smoother (recon.estimation.kalman) against the truth
+of scenarios whose truth model equals the filter model: consistency (NIS, NEES), f1 ≈ f2, the
+smoother better than the filter, and bad input — a sensor dropping out, a gap of hours, a
+diverging run. The linear case against filterpy is tests/test_information_filter.py."""
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from recon import quaternion as quat
+from recon.estimation import Measurements, SensorModel, Status, kalman
+from recon.estimation.lsq_dynamic import DynamicModel
+from recon.estimation.segment import Segment
+from recon.params import SatelliteParams
+from tests.conftest import EPOCH
+from tests.test_lsq import BIAS, MOUNTS, THETA_TRUE, Scenario, _cfg
+
+deg = np.pi / 180.0
+#: process noise far below the data's information: the filter model is then the (noise-free) truth model
+QUIET = {"methods": {"kalman": {"process_noise": {k: 1e-12 for k in (
+    "attitude_rad_per_sqrt_s", "omega_rad_s_per_sqrt_s", "aero_m3_per_sqrt_s", "gyrostatic_per_sqrt_s", "dipole_Am2_per_sqrt_s",
+    "torque_Nm_per_sqrt_s", "bias_nT_per_sqrt_s")}}}}
+
+
+def _segment(scenario, meas, **cfg_changes):
+    params = SatelliteParams.from_dict({**_cfg(), **cfg_changes})
+    return Segment(params=params, telemetry=None, epoch=EPOCH, t_first=0.0, t_last=float(scenario.t1), sensors=SensorModel.from_params(params),
+                   meas=meas, orbit=None, make_env=lambda a, b: scenario.env)
+
+
+def _true_state(scenario, layout, t, q_ref):
+    """The truth in the filter's coordinates at times t (δφ about q_ref)."""
+    q, w = scenario.truth.state(t)
+    dphi = quat.to_rotation_vector(quat.multiply(quat.conjugate(q_ref), quat.normalize(q)))
+    x = np.zeros((len(t), layout.dim))
+    x[:, layout.attitude], x[:, layout.omega] = dphi, w
+    x[:, layout.theta] = THETA_TRUE[layout.theta_index]
+    x[:, layout.bias] = np.concatenate([BIAS[s] for s in MOUNTS])
+    return x
+
+
+def _user_prior(scenario, segment, rng, sigma_scale=1.0):
+    """A prior drawn from its own covariance around the truth (a consistent user prior)."""
+    model = DynamicModel.from_params(segment.params)
+    layout = kalman.FilterLayout(np.flatnonzero(model.free[6:]), segment.sensors.sensors)
+    sig = np.concatenate([[0.2 * deg] * 3, [2e-5] * 3, np.full(layout.n_theta, 0.0), [100.0] * (3 * layout.n_sensors)])
+    th_sig = {0: 0.3, 3: 0.3, 4: 0.3, 5: 0.3, 9: 5e-6}
+    sig[layout.theta] = [th_sig.get(int(i), 0.3) for i in layout.theta_index]
+    sig *= sigma_scale
+    x_true = _true_state(scenario, layout, np.array([0.0]), scenario.q0)[0]
+    x0 = x_true + rng.normal(size=layout.dim) * sig
+    # the prior's attitude is about a reference that is itself wrong: re-express it about its own mean
+    q_ref = quat.multiply(scenario.q0, quat.from_rotation_vector(x0[layout.attitude]))
+    x0[layout.attitude] = 0.0
+    return kalman.Estimate0(0.0, x0, np.diag(sig**2), q_ref, "user prior"), layout
+
+
+@pytest.fixture(scope="module")
+def perfect(foton_orbit):
+    return Scenario(foton_orbit, duration_s=3000.0, w0_deg_s=(0.3, 0.1, -0.08), seed=21)
+
+
+def _nees(scenario, run, smoothed):
+    x, cov, q_ref = run.node_states(smoothed)
+    xt = np.array([_true_state(scenario, run.afm.layout, np.array([t]), q)[0] for t, q in zip(run.t_nodes, q_ref, strict=True)])
+    e = xt - x
+    return np.array([ek @ np.linalg.solve(ck, ek) for ek, ck in zip(e, cov, strict=True)])
+
+
+def test_filter_and_smoother_are_consistent_with_their_covariance(perfect):
+    """Truth model = filter model (its parameters constant, so the process noise is made negligible),
+    a consistent prior: the NIS of every update and the NEES of the filter (last node) and of the
+    smoother (mid-span), over realisations, inside their 95 % χ² bands."""
+    rng = np.random.default_rng(7)
+    nees_f, nees_s, nis, dof = [], [], 0.0, 0
+    n_real = 8
+    for _ in range(n_real):
+        seg = _segment(perfect, perfect.measurements(rng), **QUIET)
+        est, layout = _user_prior(perfect, seg, rng)
+        run = kalman.run_filter(seg, "f2", grid_s=500.0, start=est)
+        nis += sum(s.update.nis for s in run.steps)
+        dof += sum(s.update.dof for s in run.steps)
+        nees_f.append(_nees(perfect, run, False)[-1])
+        kalman.run_smoother(run)
+        ns = _nees(perfect, run, True)
+        nees_s.append(ns[len(ns) // 2])  # mid-span, where the smoother differs most from the filter
+    n = layout.dim
+    lo, hi = chi2.ppf(0.025, n_real * n) / n_real, chi2.ppf(0.975, n_real * n) / n_real
+    print(f"\nNIS/dof {nis / dof:.3f} over {dof} components; NEES filter {np.mean(nees_f):.1f}, smoother {np.mean(nees_s):.1f} "
+          f"(band {lo:.1f}–{hi:.1f}, dim {n})")
+    assert chi2.ppf(0.025, dof) <= nis <= chi2.ppf(0.975, dof)
+    assert lo <= np.mean(nees_f) <= hi
+    assert lo <= np.mean(nees_s) <= hi
+
+
+def test_f1_and_f2_agree_and_the_smoother_is_closer_to_the_truth(perfect):
+    """Default process noise: both variants within 3σ of the truth (RMS), f1 and f2 close to each
+    other (their difference well inside the formal σ), nodes of f1 at the integrator's steps, and
+    the smoother closer to the truth than the filter."""
+    rng = np.random.default_rng(8)
+    seg = _segment(perfect, perfect.measurements(rng))
+    est, _ = _user_prior(perfect, seg, rng)
+    runs = {v: kalman.run_filter(seg, v, grid_s=200.0, start=est) for v in ("f1", "f2")}
+    f1_steps = np.diff(runs["f1"].t_nodes)
+    assert np.all(f1_steps[:-1] >= kalman.F1_MIN_STEP_S - 1e-6) and np.all(f1_steps <= kalman.F1_MAX_STEP_S + 1e-6)
+    err, sig, q_at = {}, {}, {}
+    t_common = runs["f2"].t_nodes
+    for v, run in runs.items():
+        assert all(s.status == Status.OK for s in run.steps)
+        _, cov, q_ref = run.node_states()
+        qt, _ = perfect.truth.state(run.t_nodes)
+        err[v] = quat.angle_between(q_ref, quat.normalize(qt))
+        sig[v] = np.sqrt(np.trace(cov[:, :3, :3], axis1=1, axis2=2))
+        ds_t = np.isin(np.round(run.t_nodes, 6), np.round(t_common, 6))
+        q_at[v] = q_ref[ds_t]
+        # one realisation, errors correlated from node to node (the gyrostatic k, known to ~0.3 kg m²/s,
+        # moves the attitude by ~0.5° per step): the RMS normalised error, not a per-node bound
+        assert np.sqrt(np.mean((err[v][1:] / sig[v][1:]) ** 2)) < 3.0, (v, err[v] / sig[v])
+    diff = quat.angle_between(q_at["f1"], q_at["f2"]) if len(q_at["f1"]) == len(q_at["f2"]) else None
+    run = kalman.run_smoother(runs["f2"])
+    x_s, _, q_ref = run.node_states(True)
+    q_s = quat.multiply(q_ref, quat.from_rotation_vector(x_s[:, :3]))
+    qt, _ = perfect.truth.state(run.t_nodes)
+    err_s = quat.angle_between(q_s, quat.normalize(qt))
+    rms = {k: np.rad2deg(np.sqrt(np.mean(v[1:] ** 2))) for k, v in (*err.items(), ("rts", err_s))}
+    print(f"\nattitude error RMS at the nodes: {', '.join(f'{k} {v:.4f}°' for k, v in rms.items())}; "
+          f"f1 − f2 at common nodes {np.rad2deg(np.sqrt(np.mean(diff ** 2))) if diff is not None else float('nan'):.4f}°, "
+          f"formal σ (f2) {np.rad2deg(np.sqrt(np.mean(sig['f2'][1:] ** 2))):.4f}°")
+    if diff is not None:
+        assert np.sqrt(np.mean(diff**2)) < np.sqrt(np.mean(sig["f2"][1:] ** 2))
+    assert rms["rts"] < rms["f2"]
+
+
+def test_a_sensor_dropping_out_and_a_gap_of_an_hour(foton_orbit):
+    sc = Scenario(foton_orbit, duration_s=8000.0, w0_deg_s=(0.3, 0.1, -0.08), seed=22)
+    rng = np.random.default_rng(9)
+    meas = sc.measurements(rng)
+    h = meas.h_nT.copy()
+    h[meas.t_s > 2000.0, 1] = np.nan  # sensor B dead from 2000 s on
+    h[(meas.t_s > 2500.0) & (meas.t_s < 6100.0)] = np.nan  # no data at all for an hour
+    seg = _segment(sc, Measurements(meas.t_s, h))
+    est, _ = _user_prior(sc, seg, rng)
+    run = kalman.run_filter(seg, "f2", grid_s=200.0, start=est)
+    empty = [s for s in run.steps if s.update.dof == 0]
+    assert len(empty) >= 17  # the gap: predictions only
+    assert all(s.status == Status.OK for s in run.steps) and not any(s.restart for s in run.steps)
+    _, cov, q_ref = run.node_states()
+    qt, _ = sc.truth.state(run.t_nodes)
+    err = quat.angle_between(q_ref, quat.normalize(qt))
+    sig = np.sqrt(np.trace(cov[:, :3, :3], axis1=1, axis2=2))
+    i_gap = int(np.searchsorted(run.t_nodes, 6000.0))
+    assert sig[i_gap] > sig[int(np.searchsorted(run.t_nodes, 2400.0))]  # the covariance grew over the gap
+    assert np.all(err[1:] < 4 * sig[1:])  # the truth stays inside the formal bounds, gap included
+    assert sig[-1] < sig[i_gap] and err[-1] < 3 * sig[-1]  # data again: the filter recovers
+    print(f"\nattitude σ before the gap {np.rad2deg(sig[int(np.searchsorted(run.t_nodes, 2400.0))]):.3f}°, at its end "
+          f"{np.rad2deg(sig[i_gap]):.3f}°, at the end {np.rad2deg(sig[-1]):.3f}° (error {np.rad2deg(err[-1]):.3f}°)")
+
+
+def test_a_diverging_run_is_flagged_and_restarted(foton_orbit):
+    """An impulse the model does not know (Δω = 0.05 °/s at 1500 s) with tiny process noise: the
+    filter loses the track, the windowed test flags it and it restarts from a batch solution."""
+    sc = Scenario(foton_orbit, duration_s=9000.0, w0_deg_s=(0.3, 0.1, -0.08), seed=23)
+    from recon import integrate
+
+    q1, w1 = sc.truth.state(1500.0)
+    kicked = integrate.integrate_attitude(sc.body, sc.env, 1500.0, q1, w1 + np.array([0.0, 0.05, 0.0]) * deg, THETA_TRUE, sc.t1,
+                                          sensitivities=False)
+    rng = np.random.default_rng(10)
+    meas = sc.measurements(rng)
+    late = sc.t > 1500.0
+    q, _ = kicked.state(sc.t[late])
+    b = quat.rotate_inverse(q, sc.env.at(sc.t[late])[3])
+    meas.h_nT[late] = np.stack([b @ MOUNTS[s] + BIAS[s] for s in MOUNTS], axis=1) + (meas.h_nT[late] - sc.clean[late])
+    quiet = {"methods": {"kalman": {"process_noise": {"attitude_rad_per_sqrt_s": 1e-9, "omega_rad_s_per_sqrt_s": 1e-11}},
+                         "lsq": {"interval_s": 3000.0, "overlap_s": 500.0}}}
+    seg = _segment(sc, meas, **quiet)
+    est, _ = _user_prior(sc, seg, rng)
+    run = kalman.run_filter(seg, "f2", grid_s=200.0, start=est)
+    flagged = [s for s in run.steps if s.status == Status.DIVERGED]
+    assert flagged and all(s.t1 > 1500.0 for s in flagged), [(s.t1, s.status) for s in run.steps]
+    assert any(s.restart for s in run.steps)
+    _, _, q_ref = run.node_states()
+    qt, _ = kicked.state(run.t_nodes[-3:])
+    assert np.rad2deg(quat.angle_between(q_ref[-3:], quat.normalize(qt))).max() < 0.2  # back on the track
+    assert any("restarted" in m for m in run.messages)
