@@ -23,7 +23,7 @@ TELEMETRY ?= data/foton_m3/telemetry.nc
 PARAMS    ?= params/foton_m3.yaml
 OUT       ?= reports
 KERNEL    := recon
-NOTEBOOKS := 00_models 01_data ch3_magnetometers ch1_lsq  # ch3 first: ch1 takes its recommended sensors
+NOTEBOOKS := 00_models 01_data ch3_magnetometers ch1_lsq ch1_kalman  # ch3 first: ch1 takes its recommended sensors; ch1_kalman compares with lsq_dynamic
 
 .PHONY: help setup test test-all lint notebooks data reports bench clean
 

@@ -26,6 +26,9 @@ import numpy as np
 
 from .frames import geodetic_from_greenwich, gmst, sun_direction_inertial
 
+__all__ = ["H_MIN_KM", "H_MAX_KM", "tables", "f0_column", "night_density", "factor_polynomial", "kp_factor", "semiannual",
+           "SolarGeomagnetic", "density"]
+
 H_MIN_KM, H_MAX_KM = 120.0, 1500.0
 
 

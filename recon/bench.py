@@ -7,6 +7,8 @@ import time
 
 import numpy as np
 
+__all__ = ["main"]
+
 
 def _best(fn, repeat=3):
     out = []
@@ -46,9 +48,58 @@ def main(params="params/foton_m3.yaml"):
     t1 = _best(lambda: run(True))
     print(f"attitude, one 6200-s interval: state only {t0:.3f} s; with variational equations {t1:.3f} s "
           f"= {t1 / t0:.2f} × state only")
-    _bench_lsq(params, env, run(False), t0)
+    results = {"integration_state_s": t0, "integration_s": t1}
+    results.update(_bench_lsq(params, env, run(False), t0))
     ts = _best(lambda: simulate.simulate(params, duration_s=3 * 3600.0), repeat=1)
     print(f"simulator: 3 h of flight in {ts:.2f} s")
+    results["simulate_3h_s"] = ts
+    results.update(_bench_kalman())
+    results["peak_rss_mb"] = _peak_rss_mb()
+    _write(results)
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _write(results):
+    import json
+
+    from .paths import resolve
+
+    out = resolve("reports") / "bench.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=1, sort_keys=True) + "\n")
+    print(f"→ {out}")
+
+
+def _bench_kalman():
+    """f2 (200 s) filter + RTS smoother over the Fig. 1 span (16.7 h) of the embedded Foton M-3 flight,
+    from no prior knowledge; with BENCH_FLIGHT=1 also over the whole flight (≈ 20 min)."""
+    import os
+
+    from .estimation import kalman, prepare
+    from .paths import resolve
+
+    tel = resolve("data/foton_m3/telemetry.nc")
+    if not tel.exists():
+        print("Kalman filter: no embedded data (make data), skipped")
+        return {}
+    out = {}
+    spans = [("kf_rts_16h_s", 60200.0)] + ([("kf_rts_flight_s", None)] if os.environ.get("BENCH_FLIGHT") else [])
+    for key, dur in spans:
+        seg = prepare(tel, "params/foton_m3.yaml", sensors=["M1", "M3", "M4"], duration_s=dur)
+        tic = time.perf_counter()
+        run = kalman.run_filter(seg, "f2", grid_s=200.0)
+        t_f = time.perf_counter() - tic
+        kalman.run_smoother(run)
+        out[key] = time.perf_counter() - tic
+        print(f"Kalman f2 (200 s) + RTS over {seg.t_last - seg.t_first:.0f} s: {out[key]:.1f} s "
+              f"(filter {t_f:.1f} s incl. the batch start, smoother {out[key] - t_f:.1f} s; {len(run.steps)} steps; "
+              f"peak RSS so far {_peak_rss_mb():.0f} MB)")
+    return out
 
 
 def _bench_lsq(params, env, truth, t_state):
@@ -73,6 +124,7 @@ def _bench_lsq(params, env, truth, t_state):
     tg = _best(lambda: global_first_stage(model, env, meas, 0.0, 6200.0, settings), repeat=1)
     print(f"batch LSQ, one 6200-s interval (3 sensors, {len(t)} samples): {tw:.2f} s from the previous interval's "
           f"solution = {tw / t_state:.1f} × one state integration (target ≤ 1 s); global stage from nothing {tg:.2f} s")
+    return {"lsq_interval_s": tw, "lsq_global_stage_s": tg}
 
 
 if __name__ == "__main__":

@@ -2,6 +2,8 @@
 
 import numpy as np
 
+__all__ = ["OMEGA_EARTH", "OMEGA_EARTH_VECTOR", "GM_EARTH", "R_EARTH_GRAVITY", "WGS84_A", "WGS84_F", "R_EARTH_IGRF", "DAY_S"]
+
 #: Earth rotation rate about Y3 of the Greenwich frame [rad/s] (CONVENTIONS).
 OMEGA_EARTH = 7.2921158553e-5
 #: ω_E e3, the Earth rotation vector in the Greenwich frame [rad/s] — the one copy every module uses.

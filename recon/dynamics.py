@@ -28,6 +28,10 @@ from numba import njit
 from .constants import GM_EARTH, OMEGA_EARTH_VECTOR
 from .quaternion import skew
 
+__all__ = ["N_STATE", "N_PARAM", "PARAM_NAMES", "PARAM_UNITS", "THETA_AERO", "THETA_GYRO", "THETA_DIPOLE", "THETA_TORQUE",
+           "NORM_GAIN", "xi", "to_body", "to_body_jacobian", "Torques", "RigidBody", "rhs", "kinetic_energy",
+           "angular_momentum_body"]
+
 N_STATE = 7
 N_PARAM = 12
 PARAM_NAMES = ("aero_p1", "aero_p2", "aero_p3", "gyro_k1", "gyro_k2", "gyro_k3", "dipole_m1", "dipole_m2", "dipole_m3",

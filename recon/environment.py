@@ -16,6 +16,8 @@ from scipy.interpolate import CubicSpline
 
 from .epochs import at_seconds
 
+__all__ = ["Environment"]
+
 
 @dataclass
 class Environment:

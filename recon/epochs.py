@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["as_datetime64", "seconds_since", "at_seconds", "julian_date", "day_of_year", "decimal_year"]
+
 _J2000 = np.datetime64("2000-01-01T12:00:00", "ns")
 
 

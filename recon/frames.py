@@ -15,6 +15,10 @@ from . import quaternion as quat
 from .constants import OMEGA_EARTH, OMEGA_EARTH_VECTOR, WGS84_A, WGS84_F
 from .epochs import julian_date
 
+__all__ = ["rot1", "rot2", "rot3", "gmst", "inertial_to_greenwich", "greenwich_to_inertial", "teme_to_greenwich",
+           "inertial_velocity_greenwich", "geodetic_from_greenwich", "sun_direction_inertial", "orbital_frame",
+           "angles_to_matrix", "matrix_to_angles", "quaternion_to_angles", "angles_to_quaternion"]
+
 _E3 = np.array([0.0, 0.0, 1.0])
 
 

@@ -16,6 +16,8 @@ import numpy as np
 from .constants import R_EARTH_IGRF
 from .epochs import decimal_year
 
+__all__ = ["IGRF_FIRST_YEAR", "IGRF_LAST_YEAR", "igrf_greenwich"]
+
 IGRF_FIRST_YEAR, IGRF_LAST_YEAR = 1900.0, 2030.0
 
 

@@ -15,6 +15,8 @@ from math import factorial, sqrt
 import numba
 import numpy as np
 
+__all__ = ["GravityField", "egm2008", "potential", "acceleration"]
+
 
 @dataclass(frozen=True)
 class GravityField:

@@ -22,6 +22,9 @@ from scipy.integrate import solve_ivp
 from . import dynamics
 from . import quaternion as quat
 
+__all__ = ["N_Z", "Z_NAMES", "Z_UNITS", "Z_ATTITUDE", "Z_OMEGA", "Z_THETA", "AttitudeSolution", "initial_sensitivity",
+           "integrate_attitude"]
+
 N_Z = 6 + dynamics.N_PARAM
 Z_NAMES = ("dphi1", "dphi2", "dphi3", "omega1", "omega2", "omega3") + dynamics.PARAM_NAMES
 Z_UNITS = ("rad",) * 3 + ("rad s-1",) * 3 + dynamics.PARAM_UNITS

@@ -21,6 +21,9 @@ import xarray as xr
 from . import __version__
 from .orbit import tle_checksum_ok
 
+__all__ = ["MAG_UNITS", "RATE_UNITS", "POS_UNITS", "VEL_UNITS", "TelemetryError", "validate_telemetry", "read_telemetry",
+           "load_run", "read_csv_telemetry", "sha256", "git_commit", "write_atomic", "compression", "write_product"]
+
 MAG_UNITS = {"nT": 1.0, "nanotesla": 1.0, "uT": 1e3, "µT": 1e3, "μT": 1e3, "microtesla": 1e3, "mT": 1e6,
              "T": 1e9, "tesla": 1e9, "G": 1e5, "gauss": 1e5, "mG": 1e2}
 RATE_UNITS = {"rad s-1": 1.0, "rad/s": 1.0, "rad s^-1": 1.0, "deg s-1": np.pi / 180, "deg/s": np.pi / 180,

@@ -8,6 +8,8 @@ import numpy as np
 from . import frames
 from . import quaternion as quat
 
+__all__ = ["long_axis_rate", "transverse_rate", "axis_to_orbit_normal", "summary"]
+
 
 def long_axis_rate(omega_body):
     """ω1 [rad/s]: the absolute rate about the long axis x1."""

@@ -8,6 +8,8 @@ import numpy as np
 from . import spaceweather
 from .frames import geodetic_from_greenwich
 
+__all__ = ["density"]
+
 
 def density(r_greenwich_m, times, indices: dict | None = None) -> np.ndarray:
     """Total mass density [kg/m³]; indices from the CelesTrak file unless ``indices`` gives

@@ -26,6 +26,9 @@ from .constants import OMEGA_EARTH_VECTOR
 from .epochs import as_datetime64, at_seconds, seconds_since
 from .frames import teme_to_greenwich
 
+__all__ = ["DensityFunction", "gost_density_function", "Drag", "acceleration_greenwich", "PropagatedOrbit", "propagate",
+           "Ephemeris", "tle_checksum_ok", "tle_checksum", "TLEOrbit"]
+
 
 DensityFunction = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """(r_greenwich_m (..., 3), times datetime64 (...)) -> density kg/m³."""

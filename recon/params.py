@@ -83,8 +83,10 @@ key                                                       unit        default   
 ``methods.kalman.process_noise.dipole_Am2_per_sqrt_s``    A m²/√s     1e-3                   … dipole m
 ``methods.kalman.process_noise.torque_Nm_per_sqrt_s``     N m/√s      1e-9                   … constant torque M0
 ``methods.kalman.process_noise.bias_nT_per_sqrt_s``       nT/√s       0.1                    … magnetometer biases
-``methods.kalman.nis_window``                             samples     20                     window of the NIS consistency check
+``methods.kalman.nis_window``                             steps       20                     window of the NIS divergence test
                                                                                              (≥ 1)
+``methods.kalman.divergence_nis_ratio``                   —           3.0                    windowed NIS/dof above this (and its
+                                                                                             99.9 % χ² quantile) = divergence
 ``methods.kalman.innovation_reject_sigma``                σ           5.0                    innovation rejection threshold
 ``methods.kinematic.session_s``                           s           4980.0                 session length
 ``methods.kinematic.overlap_s``                           s           600.0                  overlap of sessions (< session_s)
@@ -398,7 +400,7 @@ class Atmosphere(BaseModel):
 
 
 class LsqSettings(BaseModel):
-    """Batch least squares (``methods.lsq``): the intervals and every field of :class:`recon.lsq.Settings`."""
+    """Batch least squares (``methods.lsq``): the intervals and the engine's settings (:mod:`recon.estimation.engine`)."""
 
     model_config = _CONFIG
     interval_s: Num = Field(6200.0, gt=0)  #: interval length [s]
@@ -421,10 +423,6 @@ class LsqSettings(BaseModel):
             raise _Problems(("overlap_s", f"must be < interval_s = {self.interval_s:g} s (interval_s <= overlap_s), "
                                           f"got {self.overlap_s:g}"))
         return self
-
-    def settings_kwargs(self) -> dict:
-        """The keyword arguments of :class:`recon.lsq.Settings` (without the interval keys)."""
-        return {k: getattr(self, k) for k in type(self).model_fields if k not in ("interval_s", "overlap_s")}
 
 
 class MagnetometerPairSettings(BaseModel):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+__all__ = ["REPO_ROOT", "resolve"]
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -9,6 +9,8 @@ import matplotlib
 matplotlib.use("Agg") if matplotlib.get_backend().lower() == "agg" else None
 import matplotlib.pyplot as plt  # noqa: E402
 
+__all__ = ["COLUMN_IN", "PAGE_IN", "STYLE", "use_style", "save", "break_wraps"]
+
 COLUMN_IN = 3.5
 PAGE_IN = 7.2
 

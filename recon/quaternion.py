@@ -12,6 +12,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+__all__ = ["multiply", "conjugate", "normalize", "to_matrix", "from_matrix", "rotate", "rotate_inverse", "from_rotation_vector",
+           "to_rotation_vector", "angle_between", "standardize", "make_continuous", "to_scipy", "from_scipy", "omega_matrix",
+           "right_jacobian", "right_jacobian_inverse", "skew"]
+
 
 def _as(q):
     q = np.asarray(q, dtype=float)

@@ -33,6 +33,8 @@ from .io import compression, write_atomic
 from .params import ParameterError, SatelliteParams, SimGaps, Simulation, load_params
 from .paths import resolve
 
+__all__ = ["FLIGHTS", "TRUTH_STEP_S", "ORBIT_STEP_S", "Truth", "truth_environment", "simulate", "write_flight", "main"]
+
 FLIGHTS = {"foton_m3": "params/foton_m3.yaml", "foton_m2": "params/foton_m2.yaml", "foton_12": "params/foton_12.yaml"}
 TRUTH_STEP_S = 5.0
 ORBIT_STEP_S = 30.0

@@ -15,6 +15,8 @@ import numpy as np
 
 from .atmosphere import SolarGeomagnetic
 
+__all__ = ["F107_LAG_DAYS", "KP_LAG_DAYS", "daily_indices", "f81", "gost_indices"]
+
 F107_LAG_DAYS = 1.7
 KP_LAG_DAYS = 0.6
 

@@ -8,6 +8,8 @@ import xarray as xr
 from . import quaternion as quat
 from .epochs import seconds_since
 
+__all__ = ["truth_at", "errors", "rms", "per_interval", "difference"]
+
 
 def truth_at(truth: xr.Dataset, times):
     """Truth (q, ω) at product times, interpolated from the 5-s truth series.

@@ -42,7 +42,7 @@ def _true_state(scenario, layout, t, q_ref):
 def _user_prior(scenario, segment, rng, sigma_scale=1.0):
     """A prior drawn from its own covariance around the truth (a consistent user prior)."""
     model = DynamicModel.from_params(segment.params)
-    layout = kalman.FilterLayout(np.flatnonzero(model.free[6:]), segment.sensors.sensors)
+    layout = kalman.FilterLayout.of(model)
     sig = np.concatenate([[0.2 * deg] * 3, [2e-5] * 3, np.full(layout.n_theta, 0.0), [100.0] * (3 * layout.n_sensors)])
     th_sig = {0: 0.3, 3: 0.3, 4: 0.3, 5: 0.3, 9: 5e-6}
     sig[layout.theta] = [th_sig.get(int(i), 0.3) for i in layout.theta_index]

@@ -73,6 +73,21 @@ def test_ch1_lsq(tmp_path, short_telemetry):
         assert (tmp_path / "figures" / f"{name}.pdf").exists()
 
 
+def test_ch1_kalman(tmp_path, short_telemetry):
+    _run("ch1_kalman.ipynb", tmp_path, telemetry=short_telemetry, sensors="M1 M3 M4", duration_s=5400.0, tuning_span_s=5400.0)
+    import xarray as xr
+
+    for name in ("kf_f1", "kf_f2", "kf_f2_500", "rts"):
+        with xr.open_dataset(tmp_path / f"{name}.nc") as ds:
+            assert ds.attrs["method"] == name
+            assert {"quaternion", "omega", "gamma", "delta", "beta", "mag_bias", "residual", "rejected", "attitude_sigma",
+                    "omega_sigma", "nis", "node_state", "node_state_sigma", "status"} <= set(ds.data_vars)
+            assert (ds.status.values == "ok").all() and int(ds.restart.sum()) == 0
+    for name in ("ch1_fig2_kf_f1", "ch1_kf_f2_vs_f1", "ch1_fig3_rts"):
+        assert (tmp_path / "figures" / f"{name}.pdf").exists()
+    assert (tmp_path / "ch1_kalman_agreement_deg.csv").exists()
+
+
 MINIMAL_M3 = """\
 # only the CONVENTIONS minimum keys, with the Foton M-3 sensor ids and mountings (v_body = M v_sensor)
 satellite: Foton M-3 (minimal parameter file)

@@ -18,6 +18,7 @@ from recon.paths import resolve
 
 plots.use_style()
 cfg, tel, t0, t1 = io.load_run(telemetry, params, start, duration_s)
+print(f"{cfg.satellite}: keys filled from the schema's defaults:", ", ".join(cfg.defaulted) or "none")
 has_gyro = "gyro" in tel
 hours = lambda t: (t - t0) / np.timedelta64(1, "h")
 truth_path = resolve(telemetry).with_name("truth.nc")

@@ -16,6 +16,7 @@ start = None
 duration_s = 60200.0     # the Fig. 1 span (16.7 h); None: all the data
 sensors = None           # None: the recommended set of <out_dir>/magnetometer_pair.nc, else `use: true`
 grid_s = None            # None: methods.kalman.grid_s_f2 of the parameter file (two grids)
+tuning_span_s = 12400.0  # span of the process-noise tuning runs (0: skip them)
 # %%
 import time
 
@@ -53,7 +54,7 @@ wall["rts"] = time.time() - tic
 products["kf_f2"] = products["kf_f2"]  # the filtered product was built before smoothing
 for name, ds in products.items():
     ds.attrs["grid_s"] = "integrator steps (50-100 s)" if name == "kf_f1" else f"{grids[0] if name in ('kf_f2', 'rts') else grids[1]:g}"
-    path = io.write_product(ds, resolve(out_dir), name, params_path=resolve(params), input_path=resolve(telemetry))
+    path = io.write_product(ds, resolve(out_dir), name, params=cfg, input_path=resolve(telemetry))
     nis = np.nansum(ds.nis.values) / max(int(ds.nis_dof.sum()), 1)
     print(f"{name}: {ds.sizes['node'] - 1} steps in {wall[name]:.0f} s, NIS/dof {nis:.3f}, rejected {int(ds.n_rejected.sum())}, "
           f"restarts {int(ds.restart.sum())} → {path}")
@@ -86,7 +87,7 @@ hr = (res.time_mag.values - t0) / np.timedelta64(1, "h")
 for i, c in enumerate("xyz"):
     ax[3].plot(hr, res.values[:, 0, i], lw=0.3, label=f"{res.sensor.values[0]} {c}")
 ax[3].set(ylabel="residual [nT]", xlabel=f"hours from {str(t0)[:19]} UTC", ylim=(-1500, 1500))
-for a in ax:
+for a in (ax[0], ax[2], ax[3]):
     a.legend(ncol=4, loc="upper right", fontsize=6)
 ax[0].set_title(f"{cfg.satellite}: Kalman filter f1 (nodes at the integrator's steps)")
 plots.save(fig, out_dir, "ch1_fig2_kf_f1")
@@ -129,15 +130,12 @@ for a in ax:
 plots.save(fig, out_dir, "ch1_fig3_rts")
 
 
-def node_jumps(ds):
-    """|ω̇(t_n+) − ω̇(t_n−)| at the nodes: the discontinuity of the angular acceleration."""
-    k = np.flatnonzero(np.diff(ds.step_index.values) != 0)
-    return np.linalg.norm(ds.omega_dot.values[k + 1] - ds.omega_dot.values[k], axis=1)
-
-
-jf, js = node_jumps(f2), node_jumps(rts)
-print(f"ω̇ jumps at the nodes: filtered median {np.median(jf):.2e}, max {jf.max():.2e}; smoothed median {np.median(js):.2e}, "
-      f"max {js.max():.2e} rad/s² (|ω̇| median {np.median(np.linalg.norm(rts.omega_dot.values, axis=1)):.2e})")
+jf, js = f2.node_jump_omega_dot.values[1:-1], rts.node_jump_omega_dot.values[1:-1]
+wdot_med = np.median(np.linalg.norm(rts.omega_dot.values, axis=1))
+print(f"ω̇ jumps at the nodes (its discontinuity): filtered median {np.nanmedian(jf):.2e}, max {np.nanmax(jf):.2e}; "
+      f"smoothed median {np.nanmedian(js):.2e}, max {np.nanmax(js):.2e} rad/s² (|ω̇| median {wdot_med:.2e}); "
+      f"attitude jumps: filtered median {np.rad2deg(np.nanmedian(f2.node_jump_angle.values)):.4f}°, "
+      f"smoothed {np.rad2deg(np.nanmedian(rts.node_jump_angle.values)):.5f}°")
 # %% [markdown]
 # ## Agreement of the methods (RMS differences over the common span)
 # %%
@@ -157,3 +155,16 @@ print(np.rad2deg(att).round(3).to_string())
 print("ω RMS difference [rad/s]")
 print(omg.map(lambda v: f"{v:.1e}").to_string())
 np.rad2deg(att).to_csv(resolve(out_dir) / "ch1_kalman_agreement_deg.csv")
+# %% [markdown]
+# ## Process-noise tuning (NIS-based, `recon.estimation.kalman.tune_process_noise`)
+# Every density of `methods.kalman.process_noise` scaled by 0.1, 1 and 10 on the first `tuning_span_s`:
+# too little process noise shows as NIS/dof above its plateau (the model cannot follow), too much as
+# a noisier track; the parameter file's values are the smallest scale on the plateau.
+# %%
+if tuning_span_s:
+    seg_t = prepare(tel, cfg, start=start, duration_s=tuning_span_s, sensors=sensors)
+    rows = kalman.tune_process_noise(seg_t, (0.1, 1.0, 10.0), grid_s=grids[0], truth=truth)
+    tuning = pd.DataFrame(rows)
+    if "attitude_rms_rad" in tuning:
+        tuning["attitude RMS [deg]"] = np.rad2deg(tuning.pop("attitude_rms_rad")).round(3)
+    print(tuning.round(4).to_string(index=False))

@@ -24,12 +24,14 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
-from recon import frames, io, lsq, motion, plots, validation
+from recon import frames, io, motion, plots, validation
 from recon.epochs import seconds_since
+from recon.estimation import lsq_dynamic
 from recon.paths import resolve
 
 plots.use_style()
 cfg, tel, _, _ = io.load_run(telemetry, params)  # the chain selects start/duration_s itself
+print(f"{cfg.satellite}: keys filled from the schema's defaults:", ", ".join(cfg.defaulted) or "none")
 pair_product = resolve(out_dir) / "magnetometer_pair.nc"
 if sensors is None and pair_product.exists():
     with xr.open_dataset(pair_product) as pp:
@@ -38,9 +40,10 @@ if sensors is None and pair_product.exists():
 elif isinstance(sensors, str):
     sensors = sensors.replace(",", " ").split()
 tic = time.time()
-chain = lsq.reconstruct(tel, cfg, start=start, duration_s=duration_s, sensors=sensors, interval_s=interval_s, overlap_s=overlap_s)
-prod = lsq.product(chain, tel)
-path = io.write_product(prod, resolve(out_dir), "lsq_dynamic", params_path=resolve(params), input_path=resolve(telemetry))
+chain = lsq_dynamic.reconstruct(tel, cfg, start=start, duration_s=duration_s, sensors=sensors, interval_s=interval_s,
+                                overlap_s=overlap_s)
+prod = chain.to_dataset()
+path = io.write_product(prod, resolve(out_dir), "lsq_dynamic", params=cfg, input_path=resolve(telemetry))
 print(f"{len(chain.fits)} intervals in {time.time() - tic:.0f} s → {path}")
 print("status:", dict(zip(*np.unique(prod.status.values, return_counts=True))))
 print("global stage used on", int(prod.global_stage.sum()), "intervals")
@@ -95,7 +98,7 @@ ax[1].set(ylabel="ω [deg/s]")
 ax[2].set(ylabel="quaternion", xlabel=f"hours from {str(t_ref)[:19]} UTC")
 for a in ax:
     a.legend(ncol=4, loc="upper right", fontsize=6)
-ax[0].set_title(f"{cfg['satellite']}: batch LSQ, {n1} intervals (solid/dashed alternate; grey lines: interval starts)")
+ax[0].set_title(f"{cfg.satellite}: batch LSQ, {n1} intervals (solid/dashed alternate; grey lines: interval starts)")
 plots.save(fig, out_dir, "ch1_fig1_lsq")
 # %%
 t_end1 = prod.interval_end.values[n1 - 1]

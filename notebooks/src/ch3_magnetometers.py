@@ -22,16 +22,17 @@ from recon.paths import resolve
 
 plots.use_style()
 cfg, tel, _, _ = io.load_run(telemetry, params, start, duration_s)
+print(f"{cfg.satellite}: keys filled from the schema's defaults:", ", ".join(cfg.defaulted) or "none")
 window_s = min(float(window_s), float((tel.time_mag.values[-1] - tel.time_mag.values[0]) / np.timedelta64(1, "s")) / 3)
 prod = mm.analyse_all_pairs(tel, cfg, window_s=window_s)
-io.write_product(prod, resolve(out_dir), "magnetometer_pair", params_path=resolve(params), input_path=resolve(telemetry))
+io.write_product(prod, resolve(out_dir), "magnetometer_pair", params=cfg, input_path=resolve(telemetry))
 # %%
 table = pd.DataFrame({
     "RMS, worst interval [nT]": prod.residual_rms_interval.max("interval").values.round(0),
     "RMS whole [nT]": prod.residual_rms.values.round(0),
     "angle of B from nominal [deg]": [
         mm.rotation_angle_deg(prod.rotation.sel(pair=p).values,
-                              np.array(cfg["magnetometers"][p.split("-")[0]]["sensor_to_body"]).T @ np.array(cfg["magnetometers"][p.split("-")[1]]["sensor_to_body"]))
+                              cfg.magnetometers[p.split("-")[0]].mount().T @ cfg.magnetometers[p.split("-")[1]].mount())
         if np.isfinite(prod.rotation.sel(pair=p).values).all() else np.nan for p in prod.pair.values],
     "|Δ| [nT]": np.linalg.norm(prod.bias_difference.values, axis=1).round(0),
 }, index=prod.pair.values)

@@ -6,8 +6,8 @@ The generic filter algebra — prediction Z_n, P'_n^{-1}; the f1 and f2 costs mi
 Gauss–Newton; the smoother's g and Q_n — is :mod:`recon.estimation.information`. This module
 supplies the attitude models F_n, G_n for it and runs it over a segment.
 
-State at node t_n (:class:`FilterLayout`), dimension 6 + n_θ + 3 n_s (15 for one sensor and the
-dissertation's torque set p1, k):
+State at node t_n (:class:`FilterLayout`), dimension 6 + n_θ + 3 n_s (15 for one sensor with the
+aerodynamic p and the gyrostatic k, the dissertation's torque set):
 
     x = (δφ, ω, θ_free, b_1, …, b_s),  q(t_n) = q_ref,n ⊗ exp(δφ/2)
 
@@ -67,7 +67,7 @@ from .lsq_dynamic import DynamicModel, InitialState, fit_interval, global_first_
 from .sensors import field_in_sensors
 from .status import Status
 
-__all__ = ["FilterLayout", "AttitudeFilterModel", "FilterRun", "initial_estimate", "run_filter", "run_smoother", "next_f1_node"]
+__all__ = ["FilterLayout", "AttitudeFilterModel", "FilterRun", "initial_estimate", "run_filter", "run_smoother", "next_f1_node", "tune_process_noise"]
 
 F1_MIN_STEP_S, F1_MAX_STEP_S = 50.0, 100.0
 #: Gauss–Newton stops when the step is below 0.01 σ in the metric of the cost's Hessian (as the batch LSQ's step_tol)
@@ -80,6 +80,11 @@ class FilterLayout:
 
     theta_index: np.ndarray  # indices into the 12 components of θ
     sensors: tuple
+
+    @classmethod
+    def of(cls, model: DynamicModel) -> FilterLayout:
+        """The layout for a dynamic model: the θ it estimates, its sensors."""
+        return cls(np.flatnonzero(model.free[6:]), tuple(model.sensors.sensors))
 
     @property
     def n_theta(self) -> int:
@@ -346,11 +351,12 @@ def _step_data(segment, t_a, t_b):
 
 
 def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=None, prior_inflation=100.0,
-               progress=None, max_restarts=10) -> FilterRun:
+               progress=None, max_restarts=10, noise_scale=1.0) -> FilterRun:
     """The forward pass of variant ``"f1"`` or ``"f2"`` over a prepared segment.
 
     ``grid_s`` is the f2 grid step (default the first of ``methods.kalman.grid_s_f2``); ``start``
-    an :class:`Estimate0` (default: :func:`initial_estimate` at the segment start).
+    an :class:`Estimate0` (default: :func:`initial_estimate` at the segment start);
+    ``noise_scale`` multiplies every process-noise density (for :func:`tune_process_noise`).
     """
     from scipy.stats import chi2
 
@@ -361,7 +367,7 @@ def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=N
     grid_s = float(grid_s or kset.grid_s_f2[0])
     reject_sigma = float(reject_sigma or kset.innovation_reject_sigma)
     model = DynamicModel.from_params(params, segment.sensors.sensors)
-    layout = FilterLayout(np.flatnonzero(model.free[6:]), segment.sensors.sensors)
+    layout = FilterLayout.of(model)
     afm = AttitudeFilterModel(model, segment.make_env(segment.t_first, segment.t_last), layout, params.methods.lsq.rtol)
     messages = []
     est = start or initial_estimate(segment, model, layout, segment.t_first, prior_inflation=prior_inflation)
@@ -382,7 +388,8 @@ def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=N
         status = Status.OK
         pairs, y, kvar = _step_data(segment, t, t_next)
         try:
-            up, q_ref_next = _one_step(afm, variant, x, info, q_ref, t, t_next, segment.meas.t_s, pairs, y, kvar, kset, reject_sigma)
+            up, q_ref_next = _one_step(afm, variant, x, info, q_ref, t, t_next, segment.meas.t_s, pairs, y, kvar, kset, reject_sigma,
+                                       noise_scale)
         except (RuntimeError, ValueError) as exc:
             up, status = None, Status.INTEGRATION_FAILED
             messages.append(f"step {t:.0f}–{t_next:.0f} s: {exc}")
@@ -429,13 +436,16 @@ def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=N
 def _restart_update(afm, new: Estimate0, t_a, t_b):
     """A placeholder update for a step that could not be computed (its state is replaced)."""
     g = inf.Gaussian.from_covariance(new.x, new.cov)
-    f = (lambda x: (x, np.eye(len(x))))
+
+    def f(x):
+        return x, np.eye(len(x))
+
     pred = inf.Prediction(state=g, A=np.eye(len(new.x)), prior=g, F=f, L=np.full(len(new.x), 1e-30), step=(t_a, t_b))
     return inf.Update(state=g, prediction=pred, variant="restart", nis=0.0, dof=0, innovation=np.zeros(0), innovation_std=np.zeros(0),
                       standardized=np.zeros(0), mask=np.zeros(0, bool), iterations=0, converged=False, status="restart", cost=0.0)
 
 
-def _one_step(afm: AttitudeFilterModel, variant, x, info, q_ref, t_a, t_b, seg_t, pairs, y, kvar, kset, reject_sigma):
+def _one_step(afm: AttitudeFilterModel, variant, x, info, q_ref, t_a, t_b, seg_t, pairs, y, kvar, kset, reject_sigma, noise_scale=1.0):
     """Predict and update one step, then re-centre; returns (update in the final chart of node n, its reference)."""
     lay = afm.layout
     sol_hat = afm.integrate(x, q_ref, t_a, t_b)
@@ -449,7 +459,7 @@ def _one_step(afm: AttitudeFilterModel, variant, x, info, q_ref, t_a, t_b, seg_t
         return fn
 
     F = transition_to(q_pred)
-    L = process_noise(lay, kset, t_b - t_a)
+    L = process_noise(lay, kset, t_b - t_a) * noise_scale**2
     pred = inf.predict(x, info, F, L, step=(t_a, t_b))
     m = len(y)
     if variant == "f1":
@@ -514,3 +524,29 @@ def run_smoother(run: FilterRun) -> FilterRun:
         iters[k0:k0 + len(ups) + 1] = sm.iterations
     run.smoothed = inf.Smoothed(x=xs, cov=cov, iterations=iters, converged=np.ones(n + 1, bool), cost=np.zeros(n + 1))
     return run
+
+
+def tune_process_noise(segment, scales=(0.1, 1.0, 10.0), *, variant="f2", grid_s=None, truth=None):
+    """The NIS-based tuning procedure: run the filter with every process-noise density scaled by
+    each of ``scales`` and report NIS per degree of freedom (and, given a ``truth`` Dataset, the
+    attitude error RMS [rad]). Too little process noise shows as NIS/dof rising above 1 (the model
+    cannot follow the motion) and eventually as divergence; too much as a noisier track with NIS/dof
+    at or below its floor. Choose the smallest scale whose NIS/dof is within a few per cent of its
+    plateau. Returns a list of dicts (scale, nis_per_dof, rejected, restarts, attitude_rms_rad).
+    """
+    from ..validation import errors, rms
+
+    model = DynamicModel.from_params(segment.params, segment.sensors.sensors)
+    start = initial_estimate(segment, model, FilterLayout.of(model), segment.t_first)
+    rows = []
+    for sc in scales:
+        run = run_filter(segment, variant, grid_s=grid_s, start=start, noise_scale=sc)
+        nis = sum(s.update.nis for s in run.steps)
+        dof = sum(s.update.dof for s in run.steps)
+        row = {"scale": sc, "nis_per_dof": nis / max(dof, 1), "rejected": int(sum(s.rejected.sum() for s in run.steps)),
+               "restarts": int(sum(s.restart for s in run.steps))}
+        if truth is not None:
+            ang, _ = errors(run.to_dataset(), truth)
+            row["attitude_rms_rad"] = rms(ang)
+        rows.append(row)
+    return rows

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import dynamics
+from .. import quaternion as quat
 from ..epochs import at_seconds
 from .products import attitude_series, sample_residuals
 from .sensors import field_in_sensors
@@ -114,6 +115,19 @@ def filter_product(run, *, step_s=10.0):
         nis[k + 1] = up.nis if up.dof else np.nan
         dof[k + 1], n_rej[k + 1], iters[k + 1] = up.dof, int(st.rejected.sum()), up.iterations
         restart[k + 1], status[k + 1] = int(st.restart), str(st.status)
+    # what the series does at each inner node: the curve of step n ends there, that of step n+1 starts
+    jump_angle = np.full(n_nodes, np.nan)
+    jump_omega = np.full(n_nodes, np.nan)
+    jump_wdot = np.full(n_nodes, np.nan)
+    for k in range(len(sols) - 1):
+        tn = run.steps[k].t1
+        (ql, wl), (qr, wr) = sols[k].state(tn), sols[k + 1].state(tn)
+        th_l, th_r = run.afm.theta_full(x[k + 1]), run.afm.theta_full(x[k + 2])
+        dl = dynamics.rhs(tn, np.concatenate([ql, wl]), th_l, body, env)[4:7]
+        dr = dynamics.rhs(tn, np.concatenate([qr, wr]), th_r, body, env)[4:7]
+        jump_angle[k + 1] = quat.angle_between(quat.normalize(ql), quat.normalize(qr))
+        jump_omega[k + 1] = np.linalg.norm(wr - wl)
+        jump_wdot[k + 1] = np.linalg.norm(dr - dl)
     bias = x[:, lay.bias].reshape(n_nodes, lay.n_sensors, 3)
     bias_sig = sig[:, lay.bias].reshape(n_nodes, lay.n_sensors, 3)
     data.update({
@@ -127,6 +141,10 @@ def filter_product(run, *, step_s=10.0):
         "nis_dof": ("node", dof, {"long_name": "degrees of freedom of the NIS (measurement components used)"}),
         "n_rejected": ("node", n_rej, {"long_name": "samples rejected by the innovation test in the step"}),
         "gn_iterations": ("node", iters),
+        "node_jump_angle": ("node", jump_angle, {"units": "rad", "long_name": "attitude jump of the series at the node"}),
+        "node_jump_omega": ("node", jump_omega, {"units": "rad s-1", "long_name": "|omega| jump of the series at the node"}),
+        "node_jump_omega_dot": ("node", jump_wdot, {"units": "rad s-2",
+                                                    "long_name": "jump of the angular acceleration at the node (its discontinuity)"}),
         "restart": ("node", restart, {"long_name": "1 = the filter restarted from a batch solution here",
                                       "flag_values": [0, 1], "flag_meanings": "continued restarted"}),
         "status": ("node", status.astype(str), {"allowed_values": " ".join(s.value for s in Status)}),

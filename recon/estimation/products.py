@@ -15,7 +15,7 @@ from ..epochs import at_seconds, seconds_since
 from .chain import overlap_mismatch, owners
 from .status import Status
 
-__all__ = ["attitude_series", "sample_residuals", "interval_tables", "interval_series", "ANGLE_ATTRS"]
+__all__ = ["attitude_series", "sample_residuals", "interval_tables", "interval_series", "owner_function", "ANGLE_ATTRS"]
 
 ANGLE_ATTRS = {
     "gamma": {"units": "rad", "long_name": "angle gamma: third rotation, about x1, from the orbital frame Z to the body frame x",

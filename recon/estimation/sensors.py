@@ -5,7 +5,7 @@ sensor's frame and its derivative with respect to the attitude, the bias-elimina
 Magnetometer s is mounted by M_s (sensor → body, ``v_body = M_s v_sensor``); the model field in
 its frame at attitude q (body → Greenwich) is
 
-    ĥ_s = M_sᵀ R(q)ᵀ H,                                                     (1)
+    ĥ_s = M_sᵀ R(q)ᵀ H      (ĥ_i(t) = Σ_j H_j g_ji of Φ (2), rotated into sensor s)
 
 H the IGRF field in the Greenwich frame along the orbit [nT]. The rate sensor, mounted by M_g,
 reads ω_sensor = M_gᵀ ω + b_g + noise, ω the absolute rate in body axes.
@@ -97,7 +97,7 @@ class Measurements:
 
 
 def field_in_sensors(sensors: SensorModel, q, b_greenwich_nT, jacobian=False):
-    """ĥ (n, s, 3) [nT] of (1) at attitudes q (n, 4) for the Greenwich field (n, 3); with
+    """ĥ (n, s, 3) [nT] of Φ (2) in each sensor at attitudes q (n, 4) for the Greenwich field (n, 3); with
     ``jacobian`` also ∂ĥ/∂q (n, s, 3, 4) (q need not be unit: the quadratic form of R(q))."""
     b_body = dynamics.to_body(q, b_greenwich_nT)
     h = np.einsum("sji,nj->nsi", sensors.mounts, b_body)
