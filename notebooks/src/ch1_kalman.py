@@ -14,7 +14,7 @@ params = "params/foton_m3.yaml"
 out_dir = "reports"
 start = None
 duration_s = 60200.0     # the Fig. 1 span (16.7 h); None: all the data
-sensors = None           # None: the recommended set of <out_dir>/magnetometer_pair.nc, else `use: true`
+sensors = None           # None: <out_dir>/magnetometer_pair.nc's choice if made from this telemetry, else screened here
 grid_s = None            # None: methods.kalman.grid_s_f2 of the parameter file (two grids)
 tuning_span_s = 12400.0  # span of the process-noise tuning runs (0: skip them)
 # %%
@@ -33,13 +33,10 @@ from recon.paths import resolve
 plots.use_style()
 cfg, tel, _, _ = io.load_run(telemetry, params)
 pair_product = resolve(out_dir) / "magnetometer_pair.nc"
-if sensors is None and pair_product.exists():
-    with xr.open_dataset(pair_product) as pp:
-        sensors = pp.attrs["recommended_sensors"].split()
-    print("sensors recommended by the magnetometer check:", sensors)
-elif isinstance(sensors, str):
+if isinstance(sensors, str):
     sensors = sensors.replace(",", " ").split()
-seg = prepare(tel, cfg, start=start, duration_s=duration_s, sensors=sensors)
+seg = prepare(tel, cfg, start=start, duration_s=duration_s, sensors=sensors, pair_product=pair_product)
+print("sensors:", " ".join(seg.sensors.sensors), "—", seg.sensor_selection)
 grids = tuple(grid_s) if grid_s else tuple(cfg.methods.kalman.grid_s_f2)
 runs, products, wall = {}, {}, {}
 for name, variant, grid in (("kf_f1", "f1", None), ("kf_f2", "f2", grids[0]), ("kf_f2_500", "f2", grids[1])):
@@ -162,7 +159,7 @@ np.rad2deg(att).to_csv(resolve(out_dir) / "ch1_kalman_agreement_deg.csv")
 # a noisier track; the parameter file's values are the smallest scale on the plateau.
 # %%
 if tuning_span_s:
-    seg_t = prepare(tel, cfg, start=start, duration_s=tuning_span_s, sensors=sensors)
+    seg_t = prepare(tel, cfg, start=start, duration_s=tuning_span_s, sensors=list(seg.sensors.sensors))
     rows = kalman.tune_process_noise(seg_t, (0.1, 1.0, 10.0), grid_s=grids[0], truth=truth)
     tuning = pd.DataFrame(rows)
     if "attitude_rms_rad" in tuning:

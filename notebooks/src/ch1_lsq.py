@@ -14,7 +14,7 @@ start = None
 duration_s = None
 interval_s = None        # None: methods.lsq.interval_s of the parameter file
 overlap_s = None         # None: methods.lsq.overlap_s
-sensors = None           # None: the recommended set of <out_dir>/magnetometer_pair.nc, else `use: true`
+sensors = None           # None: <out_dir>/magnetometer_pair.nc's choice if made from this telemetry, else screened here
 fig1_intervals = 11
 # %%
 import time
@@ -33,15 +33,12 @@ plots.use_style()
 cfg, tel, _, _ = io.load_run(telemetry, params)  # the chain selects start/duration_s itself
 print(f"{cfg.satellite}: keys filled from the schema's defaults:", ", ".join(cfg.defaulted) or "none")
 pair_product = resolve(out_dir) / "magnetometer_pair.nc"
-if sensors is None and pair_product.exists():
-    with xr.open_dataset(pair_product) as pp:
-        sensors = pp.attrs["recommended_sensors"].split()
-    print("sensors recommended by the magnetometer check:", sensors)
-elif isinstance(sensors, str):
+if isinstance(sensors, str):
     sensors = sensors.replace(",", " ").split()
 tic = time.time()
 chain = lsq_dynamic.reconstruct(tel, cfg, start=start, duration_s=duration_s, sensors=sensors, interval_s=interval_s,
-                                overlap_s=overlap_s)
+                                overlap_s=overlap_s, pair_product=pair_product)
+print("sensors:", " ".join(chain.model.sensors.sensors), "—", chain.segment.sensor_selection)
 prod = chain.to_dataset()
 path = io.write_product(prod, resolve(out_dir), "lsq_dynamic", params=cfg, input_path=resolve(telemetry))
 print(f"{len(chain.fits)} intervals in {time.time() - tic:.0f} s → {path}")

@@ -10,6 +10,7 @@ the Chapter 3 module :mod:`recon.magnetometers`, which imports from here instead
 | :mod:`.segment` | problem set-up, once: telemetry → measurements, orbit, environment factory (:func:`prepare`) |
 | :mod:`.engine` | the least-squares engine: LM → GN, formal covariance, condition, k·σ rejection, verdict |
 | :mod:`.first_stage` | Wahba by SVD, attitude-independent biases, kinematic candidates from no prior knowledge |
+| :mod:`.screening` | two-magnetometer consistency (4) for all pairs, magnitude check, the screening rule (Chapter 3's core; every estimator screens its own sensors with it) |
 | :mod:`.chain` | overlapping interval chains, overlap mismatch, stitching |
 | :mod:`.products` | CF builders: attitude series, per-sample residuals and flags, per-interval tables |
 | :mod:`.information` | the nonlinear information-form filter (f1, f2) and RTS smoother core |

@@ -224,14 +224,15 @@ def _grow(model, env, meas, t0, t1, starts, window_s, settings):
 
 
 def reconstruct(telemetry, params=None, *, start=None, duration_s=None, sensors=None, interval_s=None, overlap_s=None,
-                global_every_interval=False, settings=None, progress=None) -> Chain:
+                global_every_interval=False, settings=None, progress=None, pair_product=None, screen=True) -> Chain:
     """Batch least squares on a chain of overlapping intervals.
 
     Parameters
     ----------
     telemetry : Segment, path or xarray.Dataset
         A prepared :class:`~recon.estimation.segment.Segment`, or telemetry (with ``params``,
-        ``start``, ``duration_s`` and ``sensors`` passed to :func:`~recon.estimation.segment.prepare`).
+        ``start``, ``duration_s``, ``sensors``, ``pair_product`` and ``screen`` passed to
+        :func:`~recon.estimation.segment.prepare`, which screens the sensors unless told which).
     interval_s, overlap_s : float, optional
         Interval length and overlap [s]; ``methods.lsq`` of the parameter file when None.
     global_every_interval : bool
@@ -243,7 +244,7 @@ def reconstruct(telemetry, params=None, *, start=None, duration_s=None, sensors=
     from .segment import Segment, prepare
 
     seg = telemetry if isinstance(telemetry, Segment) else prepare(telemetry, params, start=start, duration_s=duration_s,
-                                                                   sensors=sensors)
+                                                                   sensors=sensors, pair_product=pair_product, screen=screen)
     lsq_cfg = seg.params.methods.lsq
     settings = settings or lsq_cfg
     interval_s = float(interval_s or lsq_cfg.interval_s)
@@ -306,7 +307,8 @@ def product(chain: Chain, *, step_s=10.0):
     ds = xr.Dataset(data, coords={"time": at_seconds(t, epoch), "component": ["q0", "q1", "q2", "q3"], "axis": ["x", "y", "z"],
                                   "time_mag": tel["time_mag"].values, "sensor": names, "sensor_used": list(model.sensors.sensors),
                                   "interval": np.arange(len(fits)), "parameter": list(Z_NAMES), "parameter2": list(Z_NAMES)},
-                    attrs={"epoch": np.datetime_as_string(epoch), "sensors_used": " ".join(model.sensors.sensors)})
+                    attrs={"epoch": np.datetime_as_string(epoch), "sensors_used": " ".join(model.sensors.sensors),
+                           "sensor_selection": seg.sensor_selection})
     ds["estimate"].attrs["long_name"] = "z at the interval start: dphi (0 at the solution), omega0, theta"
     ds["parameter"].attrs["units"] = " ".join(Z_UNITS)
     return ds.isel(time_mag=np.flatnonzero(in_seg))

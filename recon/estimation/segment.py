@@ -16,7 +16,7 @@ import numpy as np
 
 from .sensors import Measurements, RateMeasurements, RateSensor, SensorModel
 
-__all__ = ["Segment", "prepare", "telemetry_orbit", "environment_factory"]
+__all__ = ["Segment", "prepare", "select_sensors", "telemetry_orbit", "environment_factory"]
 
 
 @dataclass
@@ -34,6 +34,7 @@ class Segment:
     make_env: object = field(repr=False)  # (t0, t1) -> Environment
     rate_sensor: RateSensor = None
     gyro: RateMeasurements = field(default=None, repr=False)
+    sensor_selection: str = ""  # how the sensors were chosen (given, from a pair product, screened here)
 
     def seconds(self, times) -> np.ndarray:
         """Float seconds from the epoch of datetimes (datetime64, ISO strings or datetime)."""
@@ -91,7 +92,60 @@ def environment_factory(params, orbit, epoch, t_span):
     return make
 
 
-def prepare(telemetry, params, *, start=None, duration_s=None, sensors=None) -> Segment:
+def select_sensors(tel, params, t_span, *, sensors=None, pair_product=None, screen=True):
+    """The magnetometers an estimator uses, and a sentence saying how they were chosen.
+
+    ``sensors`` given: those. Otherwise the recommendation of a ``magnetometer_pair.nc``
+    (``pair_product``) when it was made from the same telemetry (SHA-256) over a span covering
+    ``t_span`` (datetime64 pair); otherwise (no such product, or one made from other data, which
+    is said) the sensors with ``use: true`` screened here by the two-magnetometer check
+    (:func:`recon.estimation.screening.analyse_pairs` on the span): a disturbed or dead sensor is
+    never used silently.
+    """
+    import logging
+
+    from pathlib import Path
+
+    from ..params import load_params
+
+    log = logging.getLogger("recon")
+    params = load_params(params)
+    if sensors is not None:
+        return [str(s) for s in sensors], "sensors given by the caller"
+    use = params.used_sensors()
+    note = ""
+    if pair_product is not None and Path(pair_product).exists():
+        import xarray as xr
+
+        with xr.open_dataset(pair_product) as pp:
+            attrs = dict(pp.attrs)
+        sha, mine = attrs.get("telemetry_sha256", attrs.get("input_sha256", "")), str(tel.attrs.get("input_sha256", ""))
+        lo, hi = np.datetime64(attrs.get("span_start", "NaT")), np.datetime64(attrs.get("span_end", "NaT"))
+        covers = not (np.isnat(lo) or np.isnat(hi)) and lo <= t_span[0] and hi >= t_span[1]
+        if sha and sha == mine and covers:
+            chosen = [s for s in attrs.get("recommended_sensors", "").split() if s in use]
+            return chosen, f"recommended by {pair_product} (same telemetry, span {lo} … {hi})"
+        why = "other telemetry (SHA-256 differs)" if sha != mine else f"another span ({lo} … {hi})"
+        note = f"{pair_product} ignored: made from {why}; "
+        log.warning(note.rstrip("; "))
+    if not screen or tel.sizes.get("sensor", 0) < 2:
+        return use, note + "not screened (" + ("one sensor" if screen else "screening off") + "): the use: true sensors"
+    from .screening import analyse_pairs
+
+    sub = tel.sel(time_mag=slice(t_span[0], t_span[1]))
+    pa = analyse_pairs(sub, params)
+    chosen = [s for s in use if s in pa.recommended]
+    dropped = {s: pa.reasons[s] for s in use if s not in chosen}
+    msg = note + "screened here by the two-magnetometer check: " + (
+        "dropped " + "; ".join(f"{s} ({r})" for s, r in dropped.items()) if dropped else "all consistent")
+    if dropped:
+        log.warning(msg)
+    if not chosen:
+        raise ValueError(f"no usable magnetometer: {msg}")
+    return chosen, msg
+
+
+def prepare(telemetry, params, *, start=None, duration_s=None, sensors=None, pair_product=None, screen=True) -> Segment:
     """Set up a span of telemetry for estimation.
 
     Parameters
@@ -106,7 +160,11 @@ def prepare(telemetry, params, *, start=None, duration_s=None, sensors=None) -> 
     duration_s : float, optional
         Length of the span [s]; the rest of the data when None.
     sensors : list of str, optional
-        Magnetometers to use; those with ``use: true`` when None.
+        Magnetometers to use; when None, chosen by :func:`select_sensors` (the recommendation of
+        ``pair_product`` if it was made from this telemetry, else the ``use: true`` sensors
+        screened here unless ``screen`` is False).
+    pair_product : path, optional
+        A ``magnetometer_pair.nc``.
     """
     from ..epochs import as_datetime64
     from ..io import read_telemetry
@@ -120,10 +178,15 @@ def prepare(telemetry, params, *, start=None, duration_s=None, sensors=None) -> 
         raise ValueError(f"duration_s must be positive (or None for all the data), got {duration_s}")
     if epoch > times[-1]:
         raise ValueError(f"start {epoch} is after the last magnetometer sample {times[-1]}")
+    from ..epochs import at_seconds, seconds_since
+
+    t_all = seconds_since(times, epoch)
+    t_first = max(0.0, float(t_all[0]))
+    t_last = float(t_all[-1]) if duration_s is None else min(float(t_all[-1]), t_first + float(duration_s))
+    sensors, selection = select_sensors(tel, params, (at_seconds(t_first, epoch), at_seconds(t_last, epoch)), sensors=sensors,
+                                        pair_product=pair_product, screen=screen)
     sensor_model = SensorModel.from_params(params, sensors)
     meas = Measurements.from_telemetry(tel, sensor_model.sensors, epoch)
-    t_first = max(0.0, float(meas.t_s[0]))
-    t_last = float(meas.t_s[-1]) if duration_s is None else min(float(meas.t_s[-1]), t_first + float(duration_s))
     keep = (meas.t_s >= t_first) & (meas.t_s <= t_last)
     meas = Measurements(meas.t_s[keep], meas.h_nT[keep])
     orbit = telemetry_orbit(tel, epoch)
@@ -132,4 +195,5 @@ def prepare(telemetry, params, *, start=None, duration_s=None, sensors=None) -> 
     if gyro is not None:
         gyro = gyro.window(t_first, t_last)
     return Segment(params=params, telemetry=tel, epoch=epoch, t_first=t_first, t_last=t_last, sensors=sensor_model, meas=meas,
-                   orbit=orbit, make_env=make_env, rate_sensor=RateSensor.from_params(params), gyro=gyro)
+                   orbit=orbit, make_env=make_env, rate_sensor=RateSensor.from_params(params), gyro=gyro,
+                   sensor_selection=selection)
