@@ -8,11 +8,17 @@ time) and write atomically: a temporary file in the same directory, then ``os.re
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import datetime as _dt
 import hashlib
 import os
+import signal
+import socket
 import subprocess
+import sys
 import tempfile
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +28,8 @@ from . import __version__
 from .orbit import tle_checksum_ok
 
 __all__ = ["MAG_UNITS", "RATE_UNITS", "POS_UNITS", "VEL_UNITS", "TelemetryError", "validate_telemetry", "read_telemetry",
-           "load_run", "read_csv_telemetry", "sha256", "git_commit", "write_atomic", "compression", "write_product"]
+           "load_run", "read_csv_telemetry", "sha256", "git_commit", "write_atomic", "compression", "write_product",
+           "atomic_path", "write_csv", "output_lock", "OutputLock"]
 
 MAG_UNITS = {"nT": 1.0, "nanotesla": 1.0, "uT": 1e3, "µT": 1e3, "μT": 1e3, "microtesla": 1e3, "mT": 1e6,
              "T": 1e9, "tesla": 1e9, "G": 1e5, "gauss": 1e5, "mG": 1e2}
@@ -206,19 +213,283 @@ def git_commit() -> str:
         return "unknown"
 
 
-def write_atomic(ds: xr.Dataset, path, encoding=None) -> Path:
-    """Write netCDF4 to a temporary file beside ``path``, then rename over it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.stem}-", suffix=".nc", dir=path.parent)
-    os.close(fd)
+# ---- writing: atomic, interrupt-safe, permissions from the umask, one run per output directory ----
+#
+# Every output (netCDF products, figures, CSV tables) is written to a temporary file beside its
+# destination (``.tmp-<stem>-XXXXXXXX<suffix>``), then renamed over it, so a reader sees the old
+# file or the new one, never a part. The temporary files being written are registered and removed
+# on any exit: an exception, KeyboardInterrupt, normal interpreter exit (atexit) and SIGTERM/SIGHUP
+# (handlers installed once, on the first write, where the default action was in force: they remove
+# the files, then let the signal kill the process as it would have, status 128 + signal). During a
+# netCDF write SIGINT is held and acted on when the write returns (the write is then discarded): a
+# KeyboardInterrupt inside netCDF4/HDF5 can leave xarray's HDF5 lock taken and deadlock the process;
+# a second SIGINT during the same write stops the process at once (temporary files removed).
+
+_EXIT_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
+_HELD_SIGNALS = (signal.SIGINT, *_EXIT_SIGNALS)
+_live_temps: dict[str, int] = {}  # temporary file being written -> PID of the writer (not a forked child's)
+_handlers_installed = False
+
+
+def _remove_temps() -> None:
+    """Remove this process's temporary files still being written (atexit hook, signal handlers)."""
+    pid = os.getpid()
+    for tmp, owner in list(_live_temps.items()):
+        if owner == pid:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            _live_temps.pop(tmp, None)
+
+
+atexit.register(_remove_temps)
+
+
+def _die(signum: int) -> None:
+    """Remove the temporary files, then end the process by ``signum`` with its default action."""
+    _remove_temps()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    signal.signal(signum, signal.SIG_DFL)
+    with contextlib.suppress(AttributeError, OSError):
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, [signum])
+    os.kill(os.getpid(), signum)
+    os._exit(128 + signum)  # only if the default action did not end the process
+
+
+def _on_exit_signal(signum, frame) -> None:
+    _die(signum)
+
+
+def _install_handlers() -> None:
+    """Once, from the main thread: SIGTERM/SIGHUP left at their default action remove the temporary
+    files before ending the process (handlers someone else installed are left alone)."""
+    global _handlers_installed
+    if _handlers_installed or threading.current_thread() is not threading.main_thread():
+        return
+    for s in _EXIT_SIGNALS:
+        with contextlib.suppress(OSError, ValueError):
+            if signal.getsignal(s) == signal.SIG_DFL:
+                signal.signal(s, _on_exit_signal)
+    _handlers_installed = True
+
+
+class _HeldSignals:
+    """Within the block (main thread only; elsewhere nothing is changed), SIGINT and Python-level
+    handlers of SIGTERM/SIGHUP are not run at once: the signal is noted and its handler runs at
+    :meth:`release` (or on leaving the block), so a KeyboardInterrupt is never raised inside
+    netCDF4/HDF5. A signal at its default action removes the temporary files and ends the process
+    at once; the same signal twice in the block too (a second Ctrl-C stops a long write)."""
+
+    def __init__(self):
+        self._saved: dict[int, object] = {}
+        self._pending: list[int] = []
+
+    def __enter__(self):
+        _install_handlers()
+        if threading.current_thread() is threading.main_thread():
+            for s in _HELD_SIGNALS:
+                try:
+                    h = signal.getsignal(s)
+                    if h == signal.SIG_DFL:
+                        self._saved[s] = signal.signal(s, _on_exit_signal)
+                    elif callable(h) and h is not _on_exit_signal:
+                        self._saved[s] = signal.signal(s, self._note)
+                except (OSError, ValueError):
+                    pass
+        return self
+
+    def _note(self, signum, frame) -> None:
+        if signum in self._pending:
+            _die(signum)
+        self._pending.append(signum)
+
+    def release(self) -> None:
+        """Restore the handlers and run those of the signals that came in (in their order)."""
+        for s, h in self._saved.items():
+            signal.signal(s, h)
+        self._saved = {}
+        pending, self._pending = self._pending, []
+        for s in pending:
+            h = signal.getsignal(s)
+            if callable(h):
+                h(s, sys._getframe())
+            elif h == signal.SIG_DFL:
+                _die(s)
+
+    def __exit__(self, *exc):
+        self.release()
+        return False
+
+
+def _umask() -> int:
     try:
-        ds.to_netcdf(tmp, engine="netcdf4", encoding=encoding or {})
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)  # no /proc: read it by setting it (and back)
+    os.umask(mask)
+    return mask
+
+
+@contextlib.contextmanager
+def atomic_path(path):
+    """Context manager for writing ``path`` atomically: yields a temporary path beside it (same
+    suffix, so writers that infer the format from the name work) to write to; on leaving the block
+    normally the file gets the permissions ``0666 & ~umask`` (as a newly created file) and is
+    renamed over ``path``; on an exception, KeyboardInterrupt, SIGTERM/SIGHUP or interpreter exit
+    it is removed and ``path`` is left as it was. Relative paths resolve against the repository
+    root (:func:`recon.paths.resolve`); missing directories are created."""
+    from .paths import resolve
+
+    path = resolve(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _install_handlers()
+    tmp, committed = None, False
+    try:
+        with _HeldSignals():  # no interrupt between creating the file and registering it
+            fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.stem}-", suffix=path.suffix, dir=path.parent)
+            _live_temps[tmp] = os.getpid()
+            os.close(fd)
+        yield Path(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
+        committed = True
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        if tmp is not None:
+            if not committed:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(tmp)
+            _live_temps.pop(tmp, None)
+
+
+def write_atomic(ds: xr.Dataset, path, encoding=None) -> Path:
+    """Write netCDF4 to a temporary file beside ``path``, then rename over it (:func:`atomic_path`:
+    permissions from the umask, the temporary file removed on any exit). SIGINT during the write
+    is acted on when it returns, the write then discarded (``path`` keeps its previous content).
+    Relative paths resolve against the repository root."""
+    from .paths import resolve
+
+    path = resolve(path)
+    with _HeldSignals() as held, atomic_path(path) as tmp:
+        ds.to_netcdf(tmp, engine="netcdf4", encoding=encoding or {})
+        held.release()  # a KeyboardInterrupt here aborts the rename
     return path
+
+
+def write_csv(df, path, **kwargs) -> Path:
+    """``df.to_csv`` (pandas; ``kwargs`` passed on) to ``path``, atomically (:func:`atomic_path`).
+    Relative paths resolve against the repository root."""
+    from .paths import resolve
+
+    path = resolve(path)
+    with atomic_path(path) as tmp:
+        df.to_csv(tmp, **kwargs)
+    return path
+
+
+LOCK_NAME = ".recon.lock"
+_held_locks: dict[str, list] = {}  # resolved directory -> [fd, holders in this process, pid]
+
+
+class OutputLock:
+    """An exclusive lock on an output directory (``fcntl.flock`` on ``<out_dir>/.recon.lock``),
+    taken on construction: a second run (another process) writing into the same directory gets a
+    :class:`RuntimeError` naming the directory and the PID holding it, at once (no waiting).
+    Within one process the lock is shared (re-running a notebook cell does not lock itself out).
+    Held until :meth:`release`, the end of a ``with`` block, the object's deletion or the end of
+    the process (the operating system drops the lock of a process that ends, however it ends)."""
+
+    def __init__(self, out_dir):
+        from .paths import resolve
+
+        self.out_dir = resolve(out_dir)
+        self.path = self.out_dir / LOCK_NAME
+        self._active = False
+        self.acquire()
+
+    def acquire(self) -> OutputLock:
+        if self._active:
+            return self
+        import fcntl
+
+        key, pid = str(self.out_dir), os.getpid()
+        entry = _held_locks.get(key)
+        if entry is not None and entry[2] == pid:
+            entry[1] += 1
+        else:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = self._holder(fd)
+                os.close(fd)
+                raise RuntimeError(f"output directory {self.out_dir} is in use by another run ({holder}; lock file "
+                                   f"{self.path}): wait for it to end or give another out_dir") from None
+            except BaseException:
+                os.close(fd)
+                raise
+            os.ftruncate(fd, 0)
+            started = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+            os.write(fd, f"{pid}\n{socket.gethostname()} {started} {' '.join(sys.argv)[:200]}\n".encode())
+            _held_locks[key] = [fd, 1, pid]
+        self._active = True
+        return self
+
+    @staticmethod
+    def _holder(fd) -> str:
+        with contextlib.suppress(OSError, ValueError):
+            lines = os.pread(fd, 4096, 0).decode(errors="replace").splitlines()
+            if lines and lines[0].strip().isdigit():
+                more = f", {lines[1].strip()}" if len(lines) > 1 and lines[1].strip() else ""
+                return f"PID {int(lines[0])}{more}"
+        return "PID unknown: the holder has not written it yet"
+
+    def release(self) -> None:
+        if not self._active:
+            return
+        self._active = False
+        entry = _held_locks.get(str(self.out_dir))
+        if entry is None or entry[2] != os.getpid():
+            return
+        entry[1] -= 1
+        if entry[1] == 0:
+            del _held_locks[str(self.out_dir)]
+            import fcntl
+
+            with contextlib.suppress(OSError):
+                os.ftruncate(entry[0], 0)
+                fcntl.flock(entry[0], fcntl.LOCK_UN)
+            os.close(entry[0])
+
+    @property
+    def held(self) -> bool:
+        return self._active
+
+    def __enter__(self) -> OutputLock:
+        return self.acquire()
+
+    def __exit__(self, *exc):
+        self.release()
+        return False
+
+    def __del__(self):
+        with contextlib.suppress(Exception):
+            self.release()
+
+    def __repr__(self):
+        return f"OutputLock({str(self.out_dir)!r}, {'held' if self._active else 'released'})"
+
+
+def output_lock(out_dir) -> OutputLock:
+    """Lock the output directory ``out_dir`` for this run (:class:`OutputLock`): in a notebook
+    ``lock = io.output_lock(out_dir)`` near the top holds it until the kernel exits; elsewhere
+    ``with io.output_lock(out_dir): ...``. Relative paths resolve against the repository root."""
+    return OutputLock(out_dir)
 
 
 def compression(ds: xr.Dataset, float32: tuple = ()) -> dict:
@@ -235,7 +506,8 @@ def compression(ds: xr.Dataset, float32: tuple = ()) -> dict:
 
 
 def write_product(ds: xr.Dataset, out_dir, method: str, *, params=None, params_path=None, input_path=None) -> Path:
-    """Write ``<out_dir>/<method>.nc`` with provenance attributes, atomically.
+    """Write ``<out_dir>/<method>.nc`` with provenance attributes, atomically (:func:`write_atomic`);
+    a relative ``out_dir`` resolves against the repository root, as for figures (:func:`recon.plots.save`).
 
     Parameters
     ----------
@@ -276,4 +548,6 @@ def write_product(ds: xr.Dataset, out_dir, method: str, *, params=None, params_p
     if input_path is not None:
         ds.attrs["input_file"] = str(input_path)
         ds.attrs["input_sha256"] = sha256(input_path)
-    return write_atomic(ds, Path(out_dir) / f"{method}.nc", compression(ds))
+    from .paths import resolve
+
+    return write_atomic(ds, resolve(out_dir) / f"{method}.nc", compression(ds))

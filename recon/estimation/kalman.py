@@ -450,12 +450,15 @@ def _one_step(afm: AttitudeFilterModel, variant, x, info, q_ref, t_a, t_b, seg_t
     lay = afm.layout
     sol_hat = afm.integrate(x, q_ref, t_a, t_b)
     q_pred = quat.normalize(sol_hat.state(t_b)[0])
-    cache = {"x": x.copy(), "sol": sol_hat}
+    cache = {"x": x.copy(), "sol": sol_hat, "final": None}
 
-    def transition_to(q_out):
+    def transition_to(q_out, final=False):
         def fn(xx):
-            sol = cache["sol"] if np.array_equal(xx, cache["x"]) else None
-            return afm.transition(xx, q_ref, t_a, t_b, q_out, sol=sol)
+            if np.array_equal(xx, cache["x"]):
+                if final and cache["final"] is not None:
+                    return cache["final"][0].copy(), cache["final"][1].copy()
+                return afm.transition(xx, q_ref, t_a, t_b, q_out, sol=cache["sol"])
+            return afm.transition(xx, q_ref, t_a, t_b, q_out)
         return fn
 
     F = transition_to(q_pred)
@@ -480,8 +483,10 @@ def _one_step(afm: AttitudeFilterModel, variant, x, info, q_ref, t_a, t_b, seg_t
     x_new, info_new, q_new, _ = afm.recentre(up.x, up.info, q_pred)
     x_pred_new, jp = chart_change(lay, pred.x, q_pred, q_new)
     jp_inv = np.linalg.inv(jp)
-    F_final = transition_to(q_new)
-    _, a_final = F_final(x)
+    F_final = transition_to(q_new, final=True)
+    f_final, a_final = F_final(x)
+    # the smoother needs F_n at x̂_{n-1} again: keep its value, not the dense solution (memory over a whole flight)
+    cache["final"], cache["sol"] = (f_final, a_final), None
     l_final = jp @ np.diag(L) @ jp.T
     pred_final = replace(pred, state=inf.Gaussian(x=x_pred_new, info=jp_inv.T @ pred.info @ jp_inv), A=a_final, F=F_final,
                          L=l_final)
