@@ -64,6 +64,7 @@ from .. import quaternion as quat
 from ..integrate import N_Z, Z_ATTITUDE, Z_OMEGA, integrate_attitude
 from . import information as inf
 from .lsq_dynamic import DynamicModel, InitialState, fit_interval, global_first_stage
+from .progress import Progress
 from .sensors import field_in_sensors
 from .status import Status
 
@@ -356,7 +357,8 @@ def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=N
 
     ``grid_s`` is the f2 grid step (default the first of ``methods.kalman.grid_s_f2``); ``start``
     an :class:`Estimate0` (default: :func:`initial_estimate` at the segment start);
-    ``noise_scale`` multiplies every process-noise density (for :func:`tune_process_noise`).
+    ``noise_scale`` multiplies every process-noise density (for :func:`tune_process_noise`);
+    ``progress`` True shows a bar (seconds of data done, failed steps), a callable receives the updates.
     """
     from scipy.stats import chi2
 
@@ -380,6 +382,7 @@ def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=N
     t = est.t
     run = FilterRun(segment, afm, variant, np.array([t]), x.copy(), info.copy(), q_ref.copy(), [], messages=messages)
     t_nodes = [t]
+    bar = Progress(progress, int(round(segment.t_last - segment.t_first)), f"kf_{variant}", "s")
     nis_hist = []
     n_restarts = 0
     while t < segment.t_last - 1e-6:
@@ -427,8 +430,9 @@ def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=N
         run.steps.append(FilterStep(t, t_next, q_ref, q_ref_next, up, pairs, rej, restart, status))
         x, info, q_ref, t = up.x, up.info, q_ref_next, t_next
         t_nodes.append(t)
-        if progress is not None:
-            progress(t - segment.t_first, segment.t_last - segment.t_first)
+        bar.update(int(round(t - segment.t_first)), int(round(segment.t_last - segment.t_first)),
+                   failed=sum(s.status != Status.OK for s in run.steps))
+    bar.close()
     run.t_nodes = np.array(t_nodes)
     return run
 

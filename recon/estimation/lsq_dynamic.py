@@ -37,6 +37,7 @@ from ..integrate import Z_ATTITUDE, Z_NAMES, Z_OMEGA, Z_THETA, Z_UNITS, integrat
 from .chain import Chain, interval_bounds, owners, stitched_state
 from .engine import Evaluation, IntervalFit, fit_with_rejection, refine, with_overrides
 from .first_stage import distinct_candidates, kinematic_candidates
+from .progress import Progress
 from .products import attitude_series, interval_series, interval_tables, sample_residuals
 from .sensors import Measurements, SensorModel, centred_residuals, field_in_sensors
 from .status import Status
@@ -238,8 +239,9 @@ def reconstruct(telemetry, params=None, *, start=None, duration_s=None, sensors=
     global_every_interval : bool
         Solve every interval from the global stage alone (to measure how often it converges
         without help) instead of starting from the predecessor.
-    progress : callable(k, n, fit), optional
-        Called after each interval.
+    progress : bool or callable, optional
+        True: a progress bar (intervals done / total, failures so far); a callable receives
+        ``(done, total, failed=…, fit=…)`` after each interval (:class:`~recon.estimation.progress.Progress`).
     """
     from .segment import Segment, prepare
 
@@ -253,6 +255,7 @@ def reconstruct(telemetry, params=None, *, start=None, duration_s=None, sensors=
         raise ValueError(f"the selected span ({seg.t_last - seg.t_first:.0f} s) is too short for intervals of {interval_s:.0f} s")
     model = DynamicModel.from_params(seg.params, seg.sensors.sensors)
     bounds = interval_bounds(seg.t_first, seg.t_last, interval_s, overlap_s)
+    bar = Progress(progress, len(bounds), METHOD, "interval")
     fits, envs = [], []
     prev = None
     for k, (a, b) in enumerate(bounds):
@@ -277,8 +280,14 @@ def reconstruct(telemetry, params=None, *, start=None, duration_s=None, sensors=
             fit.global_stage = True
         fits.append(fit)
         prev = fit
-        if progress is not None:
-            progress(k, len(bounds), fit)
+        bar.update(k + 1, len(bounds), failed=sum(not f.ok for f in fits), fit=fit)
+    bar.close()
+    failed = [f for f in fits if not f.ok]
+    if failed:
+        import logging
+
+        logging.getLogger("recon").warning("%s: %d of %d intervals failed: %s", METHOD, len(failed), len(fits),
+                                           "; ".join(f"{f.t0:.0f}–{f.t1:.0f} s {f.status}: {f.message}" for f in failed[:10]))
     return Chain(seg, model, fits, bounds, envs, method=METHOD, builder=product)
 
 

@@ -1,0 +1,31 @@
+"""Progress of long runs: a tqdm bar (intervals or seconds done of the total, failures so far),
+or a user callback. ``progress=True`` in an estimator shows the bar, a callable receives the
+updates, None/False is silent."""
+
+from __future__ import annotations
+
+__all__ = ["Progress"]
+
+
+class Progress:
+    """``update(done, total, failed=0)`` on a bar or a callback; ``close()`` at the end."""
+
+    def __init__(self, progress, total, desc, unit):
+        self._callback = progress if callable(progress) else None
+        self._bar = None
+        if progress is True:
+            from tqdm.auto import tqdm
+
+            self._bar = tqdm(total=total, desc=desc, unit=unit, leave=True, dynamic_ncols=True)
+
+    def update(self, done, total, failed=0, **info):
+        if self._callback is not None:
+            self._callback(done, total, failed=failed, **info)
+        if self._bar is not None:
+            self._bar.n = min(done, self._bar.total)
+            self._bar.set_postfix(failed=failed, refresh=False)
+            self._bar.refresh()
+
+    def close(self):
+        if self._bar is not None:
+            self._bar.close()
