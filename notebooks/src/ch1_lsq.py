@@ -29,6 +29,7 @@ from recon.epochs import seconds_since
 from recon.estimation import lsq_dynamic
 from recon.paths import resolve
 
+lock = io.output_lock(out_dir)  # one run per out_dir at a time: held until the kernel exits
 plots.use_style()
 cfg, tel, _, _ = io.load_run(telemetry, params)  # the chain selects start/duration_s itself
 print(f"{cfg.satellite}: keys filled from the schema's defaults:", ", ".join(cfg.defaulted) or "none")
@@ -37,7 +38,7 @@ if isinstance(sensors, str):
     sensors = sensors.replace(",", " ").split()
 tic = time.time()
 chain = lsq_dynamic.reconstruct(tel, cfg, start=start, duration_s=duration_s, sensors=sensors, interval_s=interval_s,
-                                overlap_s=overlap_s, pair_product=pair_product)
+                                overlap_s=overlap_s, pair_product=pair_product, progress=True)
 print("sensors:", " ".join(chain.model.sensors.sensors), "—", chain.segment.sensor_selection)
 prod = chain.to_dataset()
 path = io.write_product(prod, resolve(out_dir), "lsq_dynamic", params=cfg, input_path=resolve(telemetry))
@@ -63,7 +64,7 @@ if truth is not None:
     err_a, err_w = validation.per_interval(prod, truth)
     stats["att err RMS [deg]"] = np.rad2deg(err_a).round(3)
     stats["ω err RMS [rad/s]"] = [f"{e:.1e}" for e in err_w]
-stats.to_csv(resolve(out_dir) / "ch1_lsq_intervals.csv", index_label="interval")
+io.write_csv(stats, resolve(out_dir) / "ch1_lsq_intervals.csv", index_label="interval")
 print(stats.head(fig1_intervals).to_string())
 # %%
 n1 = min(fig1_intervals, len(chain.fits))
@@ -71,11 +72,10 @@ fig, ax = plt.subplots(3, 1, figsize=(plots.PAGE_IN, 6.0), sharex=True)
 t_ref = prod.interval_start.values[0]
 colors = ["tab:blue", "tab:red"]
 for k in range(n1):
-    tk = prod.interval_time.values[k]
-    ok = np.isfinite(tk)
+    ok = ~np.isnat(prod.interval_time.values[k])
     if not ok.any():
         continue
-    tk = tk[ok]
+    tk = seconds_since(prod.interval_time.values[k][ok], chain.epoch)
     q = prod.interval_quaternion.values[k][ok]
     w = prod.interval_omega.values[k][ok]
     r, v = chain.orbit.state(tk)

@@ -132,10 +132,11 @@ def _scatter(dz_free, free):
     return dz
 
 
-def refine(problem, meas, point, settings, free, lm=True) -> IntervalFit:
+def refine(problem, meas, point, settings, free, lm=True, trace=None) -> IntervalFit:
     """Levenberg–Marquardt (Marquardt's diag(JᵀJ) scaling) then Gauss–Newton from ``point``.
 
     Returns an :class:`IntervalFit` (without the rejection loop, see :func:`fit_with_rejection`).
+    ``trace``, a list, receives (iteration, λ, Φ, GN step size) of every iteration (diagnostics).
     """
     t0, t1 = problem.interval
     n_free = int(free.sum())
@@ -164,6 +165,8 @@ def refine(problem, meas, point, settings, free, lm=True) -> IntervalFit:
             gn_size = np.sqrt(max(gn @ jtj @ gn, 0.0) / (phi / dof))
         except np.linalg.LinAlgError:
             gn, gn_size = np.full(n_free, np.inf), np.inf
+        if trace is not None:
+            trace.append((it, lam, phi, gn_size))
         if gn_size <= settings.step_tol:
             status = Status.OK
             break

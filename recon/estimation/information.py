@@ -812,23 +812,7 @@ def update_f1(
     gn = gauss_newton(residual, pred.x, pred.x, pred.info, options, name="f1", step=step)
     # P_n^{-1} = P'_n^{-1} + B_nᵀ K_n^{-1} B_n,   B_n = ∂G_n(x̂_n)/∂x
     state = Gaussian._checked(gn.x, gn.hessian, "P_n^{-1} (posterior information matrix)", step, chol=gn.chol)
-    return Update(
-        state=state,
-        prediction=prediction,
-        variant="f1",
-        nis=inn.nis,
-        dof=inn.dof,
-        innovation=inn.nu,
-        innovation_std=inn.sd,
-        standardized=inn.nu / inn.sd,
-        mask=inn.keep,
-        iterations=gn.iterations,
-        converged=gn.converged,
-        status=gn.status,
-        cost=gn.cost,
-        x_star=None,
-        step=step,
-    )
+    return _updated(state, prediction, "f1", inn, gn, None, step)
 
 
 def _all_rejected(prediction: Prediction, variant: str, inn: _Innovations, step: Any) -> Update:
@@ -953,23 +937,14 @@ def update_f2(
     # P_n^{-1} = A_n^{-T} (C_n + U_nᵀ K_n^{-1} U_n) A_n^{-1} = V Vᵀ,   V = A_n^{-T} R,   C_n + U_nᵀ K_n^{-1} U_n = R Rᵀ
     V = _lu_solve_transposed(lu, gn.chol)
     state = Gaussian._checked(x_new, _sym(V @ V.T), "P_n^{-1} (posterior information matrix)", step)
-    return Update(
-        state=state,
-        prediction=prediction,
-        variant="f2",
-        nis=inn.nis,
-        dof=inn.dof,
-        innovation=inn.nu,
-        innovation_std=inn.sd,
-        standardized=inn.nu / inn.sd,
-        mask=inn.keep,
-        iterations=gn.iterations,
-        converged=gn.converged,
-        status=gn.status,
-        cost=gn.cost,
-        x_star=gn.x,
-        step=step,
-    )
+    return _updated(state, prediction, "f2", inn, gn, gn.x, step)
+
+
+def _updated(state, prediction, variant, inn, gn, x_star, step) -> Update:
+    """The :class:`Update` of a Gauss–Newton update with its innovation statistics."""
+    return Update(state=state, prediction=prediction, variant=variant, nis=inn.nis, dof=inn.dof, innovation=inn.nu,
+                  innovation_std=inn.sd, standardized=inn.nu / inn.sd, mask=inn.keep, iterations=gn.iterations,
+                  converged=gn.converged, status=gn.status, cost=gn.cost, x_star=x_star, step=step)
 
 
 def innovation_outliers(update: Update, k: float) -> np.ndarray:

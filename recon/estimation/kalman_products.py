@@ -15,9 +15,9 @@ import numpy as np
 from .. import dynamics
 from .. import quaternion as quat
 from ..epochs import at_seconds
-from .products import attitude_series, sample_residuals
+from .products import attitude_series, sample_residuals, sensor_mountings
 from .sensors import field_in_sensors
-from .status import Status
+from .status import Status, flag_attributes
 
 __all__ = ["filter_product", "node_segments"]
 
@@ -149,7 +149,11 @@ def filter_product(run, *, step_s=10.0):
                                       "flag_values": [0, 1], "flag_meanings": "continued restarted"}),
         "status": ("node", status.astype(str), {"allowed_values": " ".join(s.value for s in Status)}),
     })
+    data.update(sensor_mountings(seg.sensors.sensors, seg.sensors.mounts))
+    data["state_units"] = ("state", np.array(lay.units()), {"long_name": "units of each state component"})
+    data["status_code"] = ("node", np.array([list(Status).index(Status(v)) for v in status], np.int8), flag_attributes())
     ds = xr.Dataset(data, coords={"time": at_seconds(t, epoch), "component": ["q0", "q1", "q2", "q3"], "axis": ["x", "y", "z"],
+                                  "row": ["x", "y", "z"], "col": ["x", "y", "z"],
                                   "time_mag": seg.telemetry["time_mag"].values, "sensor": [str(s) for s in seg.telemetry["sensor"].values],
                                   "sensor_used": list(seg.sensors.sensors), "node": np.arange(n_nodes), "state": names},
                     attrs={"epoch": np.datetime_as_string(epoch), "sensors_used": " ".join(seg.sensors.sensors),

@@ -38,7 +38,7 @@ from .chain import Chain, interval_bounds, owners, stitched_state
 from .engine import Evaluation, IntervalFit, fit_with_rejection, refine, with_overrides
 from .first_stage import distinct_candidates, kinematic_candidates
 from .progress import Progress
-from .products import attitude_series, interval_series, interval_tables, sample_residuals
+from .products import attitude_series, interval_series, interval_tables, sample_residuals, sensor_mountings
 from .sensors import Measurements, SensorModel, centred_residuals, field_in_sensors
 from .status import Status
 
@@ -312,10 +312,13 @@ def product(chain: Chain, *, step_s=10.0):
     data.update(res)
     data.update(interval_tables(fits, epoch, model.sensors.n_sensors, Z_NAMES, lambda f: f.point.z(), lambda f: f.point.q0))
     data.update(interval_series(fits, epoch, chain.bounds, t_a, step_s, data["quaternion"][1]))
+    data.update(sensor_mountings(model.sensors.sensors, model.sensors.mounts))
+    data["parameter_units"] = ("parameter", np.array(Z_UNITS), {"long_name": "units of each component of z"})
     names = [str(s) for s in tel["sensor"].values]
     ds = xr.Dataset(data, coords={"time": at_seconds(t, epoch), "component": ["q0", "q1", "q2", "q3"], "axis": ["x", "y", "z"],
                                   "time_mag": tel["time_mag"].values, "sensor": names, "sensor_used": list(model.sensors.sensors),
-                                  "interval": np.arange(len(fits)), "parameter": list(Z_NAMES), "parameter2": list(Z_NAMES)},
+                                  "interval": np.arange(len(fits)), "parameter": list(Z_NAMES), "parameter2": list(Z_NAMES),
+                                  "sample": np.arange(data["interval_time"][1].shape[1]), "row": ["x", "y", "z"], "col": ["x", "y", "z"]},
                     attrs={"epoch": np.datetime_as_string(epoch), "sensors_used": " ".join(model.sensors.sensors),
                            "sensor_selection": seg.sensor_selection})
     ds["estimate"].attrs["long_name"] = "z at the interval start: dphi (0 at the solution), omega0, theta"

@@ -13,9 +13,9 @@ from .. import frames
 from .. import quaternion as quat
 from ..epochs import at_seconds, seconds_since
 from .chain import overlap_mismatch, owners
-from .status import Status
+from .status import Status, flag_attributes
 
-__all__ = ["attitude_series", "sample_residuals", "interval_tables", "interval_series", "owner_function", "ANGLE_ATTRS"]
+__all__ = ["attitude_series", "sample_residuals", "sensor_mountings", "interval_tables", "interval_series", "owner_function", "ANGLE_ATTRS"]
 
 ANGLE_ATTRS = {
     "gamma": {"units": "rad", "long_name": "angle gamma: third rotation, about x1, from the orbital frame Z to the body frame x",
@@ -45,6 +45,12 @@ def attitude_series(t_s, q, w, attitude_sigma, omega_sigma, orbit, label=""):
         "attitude_sigma": (("time", "axis"), attitude_sigma, {"units": "rad", "long_name": "formal 1-sigma, body-frame small angles"}),
         "omega_sigma": (("time", "axis"), omega_sigma, {"units": "rad s-1", "long_name": "formal 1-sigma"}),
     }
+
+
+def sensor_mountings(sensors, mounts):
+    """The nominal mounting matrix of each used sensor as a product variable."""
+    return {"sensor_to_body": (("sensor_used", "row", "col"), np.asarray(mounts, float),
+                               {"units": "1", "long_name": "nominal mounting matrix of each used magnetometer: v_body = M v_sensor"})}
 
 
 def sample_residuals(tel, epoch, t_a, t_b, sensors_used, owner, fits, model_field, sample_times):
@@ -122,6 +128,7 @@ def interval_tables(fits, epoch, n_sensors, parameter_names, estimate_of, initia
         "interval_start": ("interval", at_seconds(np.array([f.t0 for f in fits]), epoch)),
         "interval_end": ("interval", at_seconds(np.array([f.t1 for f in fits]), epoch)),
         "status": ("interval", np.array(status), {"long_name": "fit status", "allowed_values": " ".join(s.value for s in Status)}),
+        "status_code": ("interval", np.array([list(Status).index(Status(v)) for v in status], np.int8), flag_attributes()),
         "status_message": ("interval", np.array(messages, dtype=str), {"long_name": "why the fit has its status"}),
         "phi": ("interval", stats["phi"], {"long_name": "Phi (2) at the solution, weighted by 1/sigma^2"}),
         "weighted_rms": ("interval", stats["weighted_rms"], {"long_name": "residual RMS in units of the assumed noise"}),
@@ -158,8 +165,11 @@ def interval_series(fits, epoch, bounds, t_a, step_s, q_stitched):
         if np.isfinite(q_stitched[i0, 0]) and qk[0] @ q_stitched[i0] < 0:  # same sign as the stitched series
             qk = -qk
         q_int[k, : len(tk)], w_int[k, : len(tk)] = qk, wk
+    times = np.full(t_int.shape, np.datetime64("NaT"), dtype="datetime64[ns]")
+    ok = np.isfinite(t_int)
+    times[ok] = at_seconds(t_int[ok], epoch)
     return {
-        "interval_time": (("interval", "sample"), t_int, {"units": "s", "long_name": f"seconds since {np.datetime_as_string(epoch)}"}),
+        "interval_time": (("interval", "sample"), times, {"long_name": "times of each interval's own series (NaT past its end)"}),
         "interval_quaternion": (("interval", "sample", "component"), q_int),
         "interval_omega": (("interval", "sample", "axis"), w_int, {"units": "rad s-1"}),
     }
