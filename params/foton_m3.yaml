@@ -43,6 +43,13 @@ constant_torque:
 atmosphere:
   model: GOST R 25645.166-2004
   indices: null                        # null: historical F10.7/Kp of the dates; or {f107: 68, f81: 70, kp: 1}
+experiments:                           # where microaccelerations are computed [m, body axes, from the centre of mass]
+  # assumed: plausible places of Foton M-3 payloads, not published coordinates. x1 is the long axis; the
+  # descent sphere (Ø 2.3 m) holds the internal facilities, Biopan-6 sits outside on its hatch
+  FLUIDPAC: [0.6, 0.4, -0.3]           # assumed: ESA fluid-physics facility in the descent sphere
+  SODI: [0.8, -0.3, 0.5]               # assumed: Selectable Optical Diagnostics Instrument
+  TEPLOOBMEN: [1.0, 0.2, 0.4]          # assumed: heat-transfer experiment
+  BIOPAN-6: [1.3, 0.0, 1.1]            # assumed: exposure facility on the outer surface
 methods:
   lsq:
     interval_s: 6200.0

@@ -8,7 +8,7 @@ import xarray as xr
 from . import quaternion as quat
 from .epochs import seconds_since
 
-__all__ = ["truth_at", "errors", "rms", "per_interval", "difference"]
+__all__ = ["truth_at", "errors", "rms", "per_interval", "difference", "truth_omega_dot"]
 
 
 def truth_at(truth: xr.Dataset, times):
@@ -77,3 +77,15 @@ def difference(a: xr.Dataset, b: xr.Dataset):
         b = b.isel(time=np.flatnonzero(ok_b))
     ang, dw = errors(a.isel(time=np.flatnonzero(sel)), b)
     return rms(ang), rms(dw)
+
+
+def truth_omega_dot(truth: xr.Dataset, times):
+    """ω̇ [rad/s²] of the truth at ``times``: the derivative of the cubic spline through the 5-s ω
+    (independent of any motion equations)."""
+    from scipy.interpolate import CubicSpline
+
+    t_truth = seconds_since(truth["time"].values, truth["time"].values[0])
+    t = seconds_since(times, truth["time"].values[0])
+    i0 = max(np.searchsorted(t_truth, t.min()) - 3, 0)
+    i1 = min(np.searchsorted(t_truth, t.max()) + 3, len(t_truth))
+    return CubicSpline(t_truth[i0:i1], truth["omega"].values[i0:i1], axis=0)(t, 1)

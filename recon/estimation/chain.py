@@ -2,8 +2,12 @@
 for any interval method whose fits have ``t0``, ``t1``, ``ok``, ``state(t)`` and
 ``state_sigma(t)`` (:class:`recon.estimation.engine.IntervalFit`).
 
-Adjacent solutions are compared on their overlap (the accuracy control of the dissertation); the
-stitched series switches from one interval to the next at the middle of their overlap.
+Adjacent solutions are compared on their overlap (the accuracy control of the dissertation). The
+stitched series (:func:`stitched_state`) switches from one interval to the next at the middle of
+their overlap; the blended series (:func:`blended_state`) passes from one to the next across the
+whole overlap with the weight w(s) = 3s² − 2s³ (s from 0 to 1 over the overlap), whose derivative
+vanishes at both ends, so that ω, ω̇ = (1 − w) ω̇_a + w ω̇_b + ẇ (ω_b − ω_a) and the attitude are
+continuous through every joint — what microaccelerations need (METHODS.md, microaccelerations).
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ import numpy as np
 
 from .. import quaternion as quat
 
-__all__ = ["Chain", "interval_bounds", "overlap_mismatch", "owners", "stitched_state"]
+__all__ = ["Chain", "interval_bounds", "overlap_mismatch", "owners", "stitched_state", "blended_state", "blend_weight"]
 
 
 def interval_bounds(t_first, t_last, interval_s, overlap_s):
@@ -101,3 +105,44 @@ def stitched_state(fits, bounds, t_s):
         sa[m], sw[m] = fit.state_sigma(tk)
     q[np.isfinite(q[:, 0])] = quat.normalize(q[np.isfinite(q[:, 0])])
     return q, w, sa, sw, own
+
+
+def blend_weight(t_s, lo, hi):
+    """w = 3s² − 2s³ and dw/dt on an overlap [lo, hi] (s = (t − lo)/(hi − lo)): C¹, flat at both ends."""
+    s = np.clip((np.asarray(t_s, float) - lo) / (hi - lo), 0.0, 1.0)
+    return 3 * s**2 - 2 * s**3, (6 * s - 6 * s**2) / (hi - lo)
+
+
+def blended_state(fits, bounds, t_s, omega_dot_of):
+    """(q, ω, ω̇, attitude σ, ω σ) of the blended series at t_s: one interval's solution outside the
+    overlaps, across an overlap a C¹ blend of the two (the attitude by a partial rotation from one to
+    the other, ω and ω̇ linearly with the weight's derivative term); ``omega_dot_of(k, t)`` gives
+    ω̇ of interval k's solution. NaN where no ``ok`` solution covers a time."""
+    q, w, sa, sw, own = stitched_state(fits, bounds, t_s)
+    t_s = np.asarray(t_s, float)
+    wd = np.full((len(t_s), 3), np.nan)
+    for k, fit in enumerate(fits):
+        m = own == k
+        if m.any() and fit.ok:
+            wd[m] = omega_dot_of(k, np.clip(t_s[m], fit.t0, fit.t1))
+    for k in range(len(fits) - 1):
+        fa, fb = fits[k], fits[k + 1]
+        lo, hi = bounds[k + 1][0], bounds[k][1]
+        m = (t_s >= lo) & (t_s <= hi)
+        if not (m.any() and fa.ok and fb.ok and hi > lo):
+            continue
+        tm = t_s[m]
+        wgt, dwgt = blend_weight(tm, lo, hi)
+        qa, wa = fa.state(tm)
+        qb, wb = fb.state(tm)
+        qa, qb = quat.normalize(qa), quat.normalize(qb)
+        rel = quat.to_rotation_vector(quat.multiply(quat.conjugate(qa), qb))
+        q[m] = quat.multiply(qa, quat.from_rotation_vector(wgt[:, None] * rel))
+        w[m] = (1 - wgt)[:, None] * wa + wgt[:, None] * wb
+        # ω̇ = (1 − w) ω̇_a + w ω̇_b + ẇ (ω_b − ω_a)
+        wd[m] = (1 - wgt)[:, None] * omega_dot_of(k, tm) + wgt[:, None] * omega_dot_of(k + 1, tm) + dwgt[:, None] * (wb - wa)
+        saa, swa = fa.state_sigma(tm)
+        sab, swb = fb.state_sigma(tm)
+        sa[m] = (1 - wgt)[:, None] * saa + wgt[:, None] * sab
+        sw[m] = (1 - wgt)[:, None] * swa + wgt[:, None] * swb
+    return q, w, wd, sa, sw

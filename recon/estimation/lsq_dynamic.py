@@ -34,7 +34,7 @@ import numpy as np
 from .. import dynamics
 from .. import quaternion as quat
 from ..integrate import Z_ATTITUDE, Z_NAMES, Z_OMEGA, Z_THETA, Z_UNITS, integrate_attitude
-from .chain import Chain, interval_bounds, owners, stitched_state
+from .chain import Chain, blended_state, interval_bounds, owners
 from .engine import Evaluation, IntervalFit, fit_with_rejection, refine, with_overrides
 from .first_stage import distinct_candidates, kinematic_candidates
 from .progress import Progress
@@ -291,10 +291,21 @@ def reconstruct(telemetry, params=None, *, start=None, duration_s=None, sensors=
     return Chain(seg, model, fits, bounds, envs, method=METHOD, builder=product)
 
 
+def omega_dot(model: DynamicModel, fit, env, t_s):
+    """ω̇ [rad/s²] of an interval's solution at t_s, from the motion equations with its θ."""
+    q, w = fit.state(t_s)
+    theta = fit.point.theta
+    return np.array([dynamics.rhs(t, np.concatenate([qi, wi]), theta, model.body, env)[4:7]
+                     for t, qi, wi in zip(np.atleast_1d(t_s), np.atleast_2d(q), np.atleast_2d(w), strict=True)])
+
+
 def product(chain: Chain, *, step_s=10.0):
-    """The ``lsq_dynamic`` product (CONVENTIONS): the stitched series on a uniform grid, the
-    per-interval series, per-interval estimates with covariances and fit statistics, overlap
-    mismatches, and the residuals and rejection flags of every magnetometer sample."""
+    """The ``lsq_dynamic`` product (CONVENTIONS): the series on a uniform grid — the interval
+    solutions blended across each overlap so that attitude, ω and ω̇ are continuous
+    (:func:`recon.estimation.chain.blended_state`) —, the per-interval series, per-interval
+    estimates with covariances and fit statistics, overlap mismatches, and the residuals and
+    rejection flags of every magnetometer sample (each from the interval owning its time, the
+    switch at the middle of the overlap)."""
     import xarray as xr
 
     from ..epochs import at_seconds
@@ -303,8 +314,10 @@ def product(chain: Chain, *, step_s=10.0):
     tel = seg.telemetry
     t_a, t_b = chain.bounds[0][0], chain.bounds[-1][1]
     t = np.arange(t_a, t_b + 1e-9, step_s)
-    q, w, sa, sw, _ = stitched_state(fits, chain.bounds, t)
-    data = attitude_series(t, q, w, sa, sw, chain.orbit, label="stitched")
+    q, w, wd, sa, sw = blended_state(fits, chain.bounds, t, lambda k, ts: omega_dot(model, fits[k], chain.envs[k], ts))
+    data = attitude_series(t, q, w, sa, sw, chain.orbit, label="intervals blended across their overlaps")
+    data["omega_dot"] = (("time", "axis"), wd, {"units": "rad s-2", "long_name": "absolute angular acceleration in body axes, "
+                                                "from the motion equations, blended across the overlaps (continuous)"})
     data["interval_index"] = ("time", owners(chain.bounds, t).astype(np.int16),
                               {"long_name": "interval whose solution the stitched series uses"})
     res, in_seg = sample_residuals(tel, epoch, t_a, t_b, model.sensors.sensors, lambda ts: owners(chain.bounds, ts), fits,
