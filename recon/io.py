@@ -12,6 +12,7 @@ import atexit
 import contextlib
 import datetime as _dt
 import hashlib
+import logging
 import os
 import signal
 import socket
@@ -25,9 +26,10 @@ import numpy as np
 import xarray as xr
 
 from . import __version__
-from .orbit import tle_checksum_ok
+from .orbit import TLEOrbit, tle_checksum_ok
 
-__all__ = ["MAG_UNITS", "RATE_UNITS", "POS_UNITS", "VEL_UNITS", "TelemetryError", "validate_telemetry", "read_telemetry",
+__all__ = ["MAG_UNITS", "RATE_UNITS", "POS_UNITS", "VEL_UNITS", "TelemetryError", "validate_telemetry", "check_plausibility",
+           "read_telemetry",
            "load_run", "read_csv_telemetry", "sha256", "git_commit", "write_atomic", "compression", "write_product",
            "atomic_path", "write_csv", "output_lock", "OutputLock"]
 
@@ -37,6 +39,17 @@ RATE_UNITS = {"rad s-1": 1.0, "rad/s": 1.0, "rad s^-1": 1.0, "deg s-1": np.pi / 
               "degree s-1": np.pi / 180, "degrees/s": np.pi / 180, "mrad s-1": 1e-3}
 POS_UNITS = {"m": 1.0, "km": 1e3}
 VEL_UNITS = {"m s-1": 1.0, "m/s": 1.0, "km s-1": 1e3, "km/s": 1e3}
+
+# Physical plausibility (check_plausibility). Sensor biases reach several thousand nT and the field
+# 20 000–60 000 nT in low orbit, so a sensor's median |h| within [0.5, 2] × the model's is safe.
+FIELD_RATIO_RANGE = (0.5, 2.0)  #: median |h| of a sensor / median |H_IGRF| along the orbit
+MAX_FIELD_NT = 1e6  #: a magnetometer sample with |h| beyond this is non-physical: rejected (NaN) and counted
+MAX_MEDIAN_RATE_RAD_S = 0.5  #: median |gyro| beyond this (≈ 29 °/s) is no satellite's rotation: a unit mistake
+MAX_RATE_RAD_S = 10.0  #: a rate sample with |ω| beyond this is non-physical: rejected (NaN) and counted
+MAX_TLE_AGE_DAYS = TLEOrbit.max_age_days  #: largest distance of the TLE epoch from the data span [d]
+ORBIT_RADIUS_RANGE_M = (6.4e6, 1e8)  #: median |position| [m]: above the surface, below the Moon's distance
+MIN_PLAUSIBILITY_SAMPLES = 10  #: fewer valid samples of a sensor: no median is formed (no check)
+_MAG_UNIT_NAMES = {1.0: "nT", 1e2: "mG", 1e3: "µT", 1e5: "G", 1e6: "mT", 1e9: "T"}
 
 
 class TelemetryError(ValueError):
@@ -77,6 +90,17 @@ def _check_values(da, name):
         raise TelemetryError(f"'{name}' contains infinite values (use NaN for missing samples)")
 
 
+def _check_sensor_ids(sensors, params):
+    if params is None:
+        return
+    from .params import load_params
+
+    known = set(load_params(params).magnetometers)
+    unknown = [s for s in sensors if s not in known]
+    if unknown:
+        raise TelemetryError(f"sensor ids {unknown} in 'sensor' are not in the parameter file's magnetometers {sorted(known)}")
+
+
 def validate_telemetry(ds: xr.Dataset, params=None) -> xr.Dataset:
     """Validated copy of a telemetry dataset in canonical units (nT, rad/s, m, m/s); with
     ``params`` (a parameter file), its sensor ids are checked against the file's magnetometers."""
@@ -93,14 +117,7 @@ def validate_telemetry(ds: xr.Dataset, params=None) -> xr.Dataset:
     _check_values(out["mag"], "mag")
     if bool(np.all(np.isnan(out["mag"].values))):
         raise TelemetryError("'mag' holds no valid sample (all NaN)")
-    sensors = [str(s) for s in ds["sensor"].values]
-    if params is not None:
-        from .params import load_params
-
-        known = set(load_params(params).magnetometers)
-        unknown = [s for s in sensors if s not in known]
-        if unknown:
-            raise TelemetryError(f"sensor ids {unknown} in 'sensor' are not in the parameter file's magnetometers {sorted(known)}")
+    _check_sensor_ids([str(s) for s in ds["sensor"].values], params)
     if "gyro" in ds:
         if ds["gyro"].dims != ("time_gyro", "axis"):
             raise TelemetryError(f"'gyro' must have dims (time_gyro, axis), has {ds['gyro'].dims}")
@@ -126,6 +143,177 @@ def validate_telemetry(ds: xr.Dataset, params=None) -> xr.Dataset:
             raise TelemetryError(f"the orbit ('time_orbit' {to[0]} … {to[-1]}) does not cover the data span {tm[0]} … {tm[-1]}")
     elif not has_tle:
         raise TelemetryError("no orbit: give global attributes tle_line1/tle_line2 or variables time_orbit/position/velocity")
+    labels = {"mag": mag.attrs.get("units"), "gyro": ds["gyro"].attrs.get("units") if "gyro" in ds else None}
+    return _plausibility(out, None, labels)
+
+
+def check_plausibility(tel: xr.Dataset, params=None) -> xr.Dataset:
+    """Physical plausibility of validated telemetry (canonical units, as :func:`validate_telemetry`
+    returns it, which calls this too); returns a copy with the non-physical samples rejected.
+
+    Errors (:class:`TelemetryError`, naming the variable and the likely mistake):
+
+    * a sensor's median |h| outside ``FIELD_RATIO_RANGE`` × the median IGRF |H| along the orbit
+      (µT or gauss labelled nT, nT labelled G, …); sensors with fewer than
+      ``MIN_PLAUSIBILITY_SAMPLES`` valid samples (a dead sensor) are skipped;
+    * a median |gyro| above ``MAX_MEDIAN_RATE_RAD_S`` (deg/s labelled rad/s);
+    * a median orbit radius outside ``ORBIT_RADIUS_RANGE_M`` (km labelled m);
+    * the TLE, when it is the orbit, more than ``MAX_TLE_AGE_DAYS`` from the data span (with an
+      ephemeris, which is used instead, a stale TLE is only logged);
+    * ``mag``/``gyro`` not in canonical units (not validated), and with ``params`` sensor ids
+      that are not the parameter file's.
+
+    Flagged and counted: magnetometer samples with |h| > ``MAX_FIELD_NT`` and rate samples with
+    |ω| > ``MAX_RATE_RAD_S`` are set to NaN, counted in the global attributes
+    ``mag_rejected_nonphysical`` (int array, one count per ``sensor``) and
+    ``gyro_rejected_nonphysical``, and logged (``logging.getLogger("recon")``). The counts add up
+    over repeated checks of the same data (already rejected samples are NaN and not counted twice).
+    """
+    for name, table, canonical in (("mag", MAG_UNITS, "nT"), ("gyro", RATE_UNITS, "rad s-1"),
+                                   ("position", POS_UNITS, "m"), ("velocity", VEL_UNITS, "m s-1")):
+        if name not in tel:
+            if name == "mag":
+                raise TelemetryError("variable 'mag' (time_mag, sensor, axis) is missing")
+            continue
+        unit = tel[name].attrs.get("units")
+        if unit is None or table.get(unit) != 1.0:
+            raise TelemetryError(f"'{name}' has units {unit!r}, not {canonical}: plausibility is checked on validated telemetry "
+                                 "(recon.io.read_telemetry or validate_telemetry)")
+    return _plausibility(tel, params, {"mag": tel["mag"].attrs.get("units"),
+                                       "gyro": tel["gyro"].attrs.get("units") if "gyro" in tel else None})
+
+
+def _norms(values) -> np.ndarray:
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.sqrt(np.sum(np.square(np.asarray(values, float)), axis=-1))
+
+
+def _mag_unit_hint(ratio, label) -> str:
+    """The likely unit mistake behind a field ratio (model-relative magnitude) far from 1."""
+    if not ratio > 1e-12:
+        return "the sensor reads (nearly) zero: dead, disconnected or not converted?"
+    f_label = MAG_UNITS.get(label, 1.0)
+    f_true = f_label / ratio  # the factor to nT the readings seem to need
+    best = min(_MAG_UNIT_NAMES, key=lambda f: abs(np.log10(f / f_true)))
+    if best != f_label and abs(np.log10(best / f_true)) < 0.5:
+        return f"the readings look like {_MAG_UNIT_NAMES[best]} labelled '{label}'"
+    return "not a unit mistake by a power of ten: check the readings' scale factor, the sensor and the orbit"
+
+
+def _orbit_field_nT(tel, t_lo, t_hi, max_points=200) -> float:
+    """Median IGRF |H| [nT] along the telemetry's orbit over [t_lo, t_hi]."""
+    from .epochs import seconds_since
+    from .estimation.segment import telemetry_orbit
+    from .geomagnetic import igrf_greenwich
+
+    if "position" in tel and "velocity" in tel:
+        # the ephemeris' own positions (building its splines over a whole flight would cost seconds)
+        to = tel["time_orbit"].values
+        k = np.flatnonzero((to >= t_lo - np.timedelta64(600, "s")) & (to <= t_hi + np.timedelta64(600, "s")))
+        if len(k) == 0:
+            k = np.array([min(int(np.searchsorted(to, t_lo)), len(to) - 1)])
+        k = k[np.unique(np.linspace(0, len(k) - 1, min(len(k), max_points)).astype(int))]
+        r, times = tel["position"].values[k], to[k]
+    else:
+        tle_epoch = TLEOrbit(str(tel.attrs["tle_line1"]), str(tel.attrs["tle_line2"]), t_lo).tle_epoch
+        limit = np.timedelta64(int(MAX_TLE_AGE_DAYS * 86400e9), "ns")
+        lo, hi = max(t_lo, tle_epoch - limit), min(t_hi, tle_epoch + limit)  # where the elements are valid
+        if hi < lo:  # the valid samples lie beyond the elements' validity: the nearest valid time
+            lo = hi = min(max(t_lo, tle_epoch - limit), tle_epoch + limit)
+        times = lo + ((hi - lo) / np.timedelta64(1, "ns") * np.linspace(0.0, 1.0, max_points)).astype("timedelta64[ns]")
+        try:
+            r, _ = telemetry_orbit(tel, lo).state(seconds_since(times, lo))
+        except (RuntimeError, ValueError) as exc:
+            raise TelemetryError(f"the orbit of the TLE (tle_line1/tle_line2) cannot be evaluated over the data span: "
+                                 f"{exc}") from exc
+    try:
+        return float(np.median(_norms(igrf_greenwich(r, times))))
+    except ValueError as exc:
+        raise TelemetryError(f"the IGRF field along the orbit cannot be evaluated for the data span {t_lo} … {t_hi}: "
+                             f"{exc}") from exc
+
+
+def _plausibility(tel, params, labels) -> xr.Dataset:
+    log = logging.getLogger("recon")
+    sensors = [str(s) for s in tel["sensor"].values]
+    _check_sensor_ids(sensors, params)
+    tm = tel["time_mag"].values
+    out = tel.copy(deep=False)
+    out.attrs = dict(tel.attrs)
+    # rate sensor: a median far beyond any satellite is a unit mistake; single wild samples are rejected
+    if "gyro" in tel:
+        w = _norms(tel["gyro"].values)
+        ok = np.isfinite(w)
+        if ok.sum() >= MIN_PLAUSIBILITY_SAMPLES and np.median(w[ok]) > MAX_MEDIAN_RATE_RAD_S:
+            med = float(np.median(w[ok]))
+            label = labels.get("gyro")
+            hint = (f"are the readings in deg/s labelled '{label}'?" if RATE_UNITS.get(label) == 1.0
+                    else f"is the 'units' attribute ('{label}') right?")
+            raise TelemetryError(f"'gyro': median |ω| {med:.3g} rad/s ({np.rad2deg(med):.3g} °/s) exceeds "
+                                 f"{MAX_MEDIAN_RATE_RAD_S} rad/s ({np.rad2deg(MAX_MEDIAN_RATE_RAD_S):.0f} °/s), "
+                                 f"beyond any satellite's rotation: {hint}")
+        with np.errstate(invalid="ignore"):
+            bad = (w > MAX_RATE_RAD_S) | np.any(np.abs(np.asarray(tel["gyro"].values, float)) > MAX_RATE_RAD_S, axis=-1)
+        n_old = int(tel.attrs.get("gyro_rejected_nonphysical", 0))
+        if bad.any():
+            values = np.array(tel["gyro"].values, float)
+            values[bad] = np.nan
+            out["gyro"] = tel["gyro"].copy(data=values)
+            log.warning("'gyro': %d non-physical samples (|ω| > %g rad/s) rejected (set to NaN)", int(bad.sum()), MAX_RATE_RAD_S)
+        out.attrs["gyro_rejected_nonphysical"] = n_old + int(bad.sum())
+    if "position" in tel:
+        rad = _norms(tel["position"].values)
+        med = float(np.median(rad))
+        if not ORBIT_RADIUS_RANGE_M[0] <= med <= ORBIT_RADIUS_RANGE_M[1]:
+            hint = "km labelled 'm'" if med < ORBIT_RADIUS_RANGE_M[0] else "m labelled 'km'"
+            raise TelemetryError(f"'position': median orbit radius {med:.4g} m is outside {ORBIT_RADIUS_RANGE_M[0]:g}…"
+                                 f"{ORBIT_RADIUS_RANGE_M[1]:g} m: are the positions in {hint}?")
+    # TLE epoch against the data span (the orbit, unless an ephemeris is given)
+    has_eph = "position" in tel and "velocity" in tel
+    if "tle_line1" in tel.attrs and "tle_line2" in tel.attrs:
+        tle_epoch = TLEOrbit(str(tel.attrs["tle_line1"]), str(tel.attrs["tle_line2"]), tm[0]).tle_epoch
+        gap = max(tm[0] - tle_epoch, tle_epoch - tm[-1], np.timedelta64(0, "ns")) / np.timedelta64(1, "D")
+        if gap > MAX_TLE_AGE_DAYS:
+            msg = (f"the TLE epoch {tle_epoch} (global attributes tle_line1/tle_line2) is {gap:.1f} d from the data span "
+                   f"{tm[0]} … {tm[-1]} (limit {MAX_TLE_AGE_DAYS:g} d)")
+            if not has_eph:
+                raise TelemetryError(msg + ": use elements valid for the data span")
+            log.warning("%s; the ephemeris (position/velocity) is used, not the TLE", msg)
+    # field magnitude per sensor against the model's along the orbit
+    mag = np.array(tel["mag"].values, float)  # a copy: the caller's data are not changed
+    h = _norms(mag)  # (n, s); NaN where any axis is missing
+    valid = np.isfinite(h)
+    checked = [s for s in range(len(sensors)) if valid[:, s].sum() >= MIN_PLAUSIBILITY_SAMPLES]
+    if checked:
+        rows = np.flatnonzero(valid[:, checked].any(axis=1))
+        model = _orbit_field_nT(tel, tm[rows[0]], tm[rows[-1]])
+        lo, hi = FIELD_RATIO_RANGE
+        problems = []
+        for s in checked:
+            med = float(np.median(h[valid[:, s], s]))
+            ratio = med / model
+            if not lo <= ratio <= hi:
+                problems.append(f"sensor {sensors[s]}: median |h| {med:.4g} nT is {ratio:.3g} × the model field "
+                                f"(median IGRF |H| {model:.0f} nT along the orbit), expected {lo:g}…{hi:g}: "
+                                + _mag_unit_hint(ratio, labels.get("mag")))
+        if problems:
+            raise TelemetryError("'mag' field magnitude far from the model's: " + "; ".join(problems))
+    # non-physical samples: rejected before any fit, flagged and counted (also a wild axis beside a missing one)
+    with np.errstate(invalid="ignore"):
+        bad = (h > MAX_FIELD_NT) | np.any(np.abs(mag) > MAX_FIELD_NT, axis=-1)
+    counts = bad.sum(axis=0).astype(np.int64)
+    old = np.atleast_1d(np.asarray(tel.attrs.get("mag_rejected_nonphysical", np.zeros(0)), dtype=np.int64))
+    if old.shape == counts.shape:
+        counts = counts + old
+    if bad.any():
+        mag[bad] = np.nan
+        out["mag"] = tel["mag"].copy(data=mag)
+        log.warning("'mag': %d non-physical samples (|h| > %g nT) rejected (set to NaN): %s", int(bad.sum()), MAX_FIELD_NT,
+                    ", ".join(f"{s} {n}" for s, n in zip(sensors, bad.sum(axis=0), strict=True) if n))
+        if np.all(np.isnan(mag)):
+            raise TelemetryError(f"'mag' holds no valid sample: all {int(bad.sum())} finite ones are non-physical "
+                                 f"(|h| > {MAX_FIELD_NT:g} nT)")
+    out.attrs["mag_rejected_nonphysical"] = counts
     return out
 
 
@@ -137,8 +325,9 @@ def read_telemetry(path, params=None) -> xr.Dataset:
     try:
         with xr.open_dataset(path) as ds:
             ds = ds.load()
-    except (OSError, ValueError) as exc:
-        raise TelemetryError(f"cannot read {path} as netCDF: {exc}") from exc
+    except Exception as exc:  # a damaged file fails in many layers (HDF5: RuntimeError, OSError, KeyError, …)
+        raise TelemetryError(f"cannot read {path} as netCDF (damaged, truncated or not netCDF): "
+                             f"{type(exc).__name__}: {exc}") from exc
     if not ds.data_vars:
         raise TelemetryError(f"{path} is empty (no variables)")
     out = validate_telemetry(ds, params)
@@ -151,17 +340,31 @@ def load_run(telemetry, params, start=None, duration_s=None):
     """What a chapter notebook starts from: (parameters, validated telemetry limited to
     [t0, t1], t0, t1) with t0 = ``start`` and t1 = t0 + ``duration_s``. Paths resolve against the
     repository root; ``start`` None is the first magnetometer sample, ``duration_s`` None the
-    rest of the data."""
+    rest of the data.
+
+    Raises ``ValueError`` for a ``duration_s`` that is not a positive finite number, a ``start``
+    after the last magnetometer sample, and a span holding no magnetometer sample.
+    """
+    from .epochs import as_datetime64
     from .params import load_params
     from .paths import resolve
 
     cfg = load_params(resolve(params) if isinstance(params, (str, Path)) else params)
     tel = read_telemetry(resolve(telemetry), cfg)
-    if duration_s is not None and not float(duration_s) > 0:
-        raise ValueError(f"duration_s must be positive (or None for all the data), got {duration_s}")
-    t0 = np.datetime64(start, "ns") if start else tel.time_mag.values[0]
-    t1 = t0 + np.timedelta64(int(duration_s * 1e9), "ns") if duration_s else tel.time_mag.values[-1]
+    if duration_s is not None:
+        d = float(duration_s)
+        if not (np.isfinite(d) and d > 0):
+            raise ValueError(f"duration_s must be a positive, finite number of seconds (or None for all the data), "
+                             f"got {duration_s}")
+    first, last = tel.time_mag.values[0], tel.time_mag.values[-1]
+    t0 = first if start is None else as_datetime64(start)
+    if t0 > last:
+        raise ValueError(f"start {t0} is after the last magnetometer sample {last} (the data cover {first} … {last})")
+    # (a duration beyond 1e9 s, i.e. 31 years, is all the data anyway: capped so that datetime64 cannot overflow)
+    t1 = last if duration_s is None else t0 + np.timedelta64(int(round(min(d, 1e9) * 1e9)), "ns")
     tel = tel.sel(time_mag=slice(t0, t1))
+    if tel.sizes["time_mag"] == 0:
+        raise ValueError(f"no magnetometer sample in the span {t0} … {t1} (the data cover {first} … {last})")
     if "time_gyro" in tel.coords:
         tel = tel.sel(time_gyro=slice(t0, t1))
     return cfg, tel, t0, t1

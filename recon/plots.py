@@ -9,6 +9,8 @@ import matplotlib
 matplotlib.use("Agg") if matplotlib.get_backend().lower() == "agg" else None
 import matplotlib.pyplot as plt  # noqa: E402
 
+from .paths import resolve  # noqa: E402
+
 __all__ = ["COLUMN_IN", "PAGE_IN", "STYLE", "use_style", "save", "break_wraps"]
 
 COLUMN_IN = 3.5
@@ -26,12 +28,16 @@ def use_style():
 
 
 def save(fig, out_dir, name) -> list[Path]:
-    """Write ``<out_dir>/figures/<name>.png`` and ``.pdf``; returns the paths."""
-    d = Path(out_dir) / "figures"
-    d.mkdir(parents=True, exist_ok=True)
+    """Write ``<out_dir>/figures/<name>.png`` and ``.pdf``, each atomically (:func:`recon.io.atomic_path`:
+    a failed or interrupted save leaves the previous file); returns the paths. A relative ``out_dir``
+    resolves against the repository root (:func:`recon.paths.resolve`), as for products."""
+    from .io import atomic_path
+
+    d = resolve(out_dir) / "figures"
     paths = [d / f"{name}.png", d / f"{name}.pdf"]
     for p in paths:
-        fig.savefig(p, bbox_inches="tight")
+        with atomic_path(p) as tmp:
+            fig.savefig(tmp, bbox_inches="tight", format=p.suffix[1:])
     return paths
 
 

@@ -12,7 +12,10 @@ continuous or in daily sessions. Deterministic: the same seed gives the same byt
 The truth is the ``simulation:`` section of a parameter file (:class:`recon.params.Simulation`);
 the sensors' nominal mountings and noise are the estimator's keys (``magnetometers``, ``gyro``).
 
-Command line: ``python -m recon.simulate --all [--missing-only]`` writes ``data/<flight>/``.
+Command line: ``python -m recon.simulate [FLIGHT ...] [--all] [--out DIR] [--missing-only | --force]``
+writes ``DIR/<flight>/`` (``DIR`` default ``data``, the embedded data sets; relative to the
+repository root); a flight folder that already holds data is refused unless ``--missing-only``
+(complete ones are skipped) or ``--force`` (overwritten) is given.
 """
 
 from __future__ import annotations
@@ -236,20 +239,38 @@ def write_flight(params: str | Path | SatelliteParams, out_dir, duration_s=None,
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("flights", nargs="*", help=f"flight names ({', '.join(FLIGHTS)})")
-    ap.add_argument("--all", action="store_true")
-    ap.add_argument("--missing-only", action="store_true")
+    ap.add_argument("--all", action="store_true", help="every flight")
+    ap.add_argument("--out", default="data", metavar="DIR",
+                    help="write DIR/<flight>/telemetry.nc and truth.nc (default: data, the embedded data sets; "
+                         "a relative DIR is taken against the repository root)")
+    ap.add_argument("--missing-only", action="store_true", help="skip the flights whose folder already holds both files")
+    ap.add_argument("--force", action="store_true", help="overwrite the data already in a flight folder")
     ap.add_argument("--duration-s", type=float, default=None)
     a = ap.parse_args(argv)
     names = list(FLIGHTS) if a.all else a.flights
+    if not names:
+        ap.error(f"name the flights to simulate ({', '.join(FLIGHTS)}) or give --all")
+    unknown = [n for n in names if n not in FLIGHTS]
+    if unknown:
+        ap.error(f"unknown flight(s) {', '.join(unknown)}: known are {', '.join(FLIGHTS)}")
+    root = resolve(a.out)
+    files = ("telemetry.nc", "truth.nc")
+    todo = []
     for name in names:
         p = resolve(FLIGHTS[name])
         if not p.exists():
             print(f"{name}: no parameter file {p}, skipped")
             continue
-        out = resolve(f"data/{name}")
-        if a.missing_only and (out / "telemetry.nc").exists() and (out / "truth.nc").exists():
+        out = root / name
+        present = [f for f in files if (out / f).exists()]
+        if a.missing_only and len(present) == len(files):
             continue
-        print(f"simulating {name} …", flush=True)
+        if present and not (a.missing_only or a.force):
+            ap.error(f"{out} already holds {' and '.join(present)}: refusing to overwrite it; give --missing-only to "
+                     f"simulate only what is missing, --force to overwrite, or --out DIR to write elsewhere")
+        todo.append((name, p, out))
+    for name, p, out in todo:
+        print(f"simulating {name} → {out} …", flush=True)
         write_flight(p, out, a.duration_s)
 
 

@@ -23,6 +23,7 @@ from recon.epochs import as_datetime64, at_seconds
 from recon.estimation.segment import telemetry_orbit
 from recon.paths import resolve
 
+lock = io.output_lock(out_dir)  # one run per out_dir at a time: held until the kernel exits
 plots.use_style()
 cfg = load_params(resolve(params))
 print(f"{cfg.satellite}: keys filled from the schema's defaults:", ", ".join(cfg.defaulted) or "none")

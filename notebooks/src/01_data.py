@@ -16,6 +16,7 @@ import xarray as xr
 from recon import io, plots
 from recon.paths import resolve
 
+lock = io.output_lock(out_dir)  # one run per out_dir at a time: held until the kernel exits
 plots.use_style()
 cfg, tel, t0, t1 = io.load_run(telemetry, params, start, duration_s)
 print(f"{cfg.satellite}: keys filled from the schema's defaults:", ", ".join(cfg.defaulted) or "none")

@@ -30,6 +30,7 @@ from recon.epochs import seconds_since
 from recon.estimation import kalman, prepare
 from recon.paths import resolve
 
+lock = io.output_lock(out_dir)  # one run per out_dir at a time: held until the kernel exits
 plots.use_style()
 cfg, tel, _, _ = io.load_run(telemetry, params)
 pair_product = resolve(out_dir) / "magnetometer_pair.nc"
@@ -41,7 +42,7 @@ grids = tuple(grid_s) if grid_s else tuple(cfg.methods.kalman.grid_s_f2)
 runs, products, wall = {}, {}, {}
 for name, variant, grid in (("kf_f1", "f1", None), ("kf_f2", "f2", grids[0]), ("kf_f2_500", "f2", grids[1])):
     tic = time.time()
-    runs[name] = kalman.run_filter(seg, variant, grid_s=grid)
+    runs[name] = kalman.run_filter(seg, variant, grid_s=grid, progress=True)
     products[name] = runs[name].to_dataset()
     wall[name] = time.time() - tic
 tic = time.time()
@@ -151,7 +152,7 @@ print("attitude RMS difference [deg]")
 print(np.rad2deg(att).round(3).to_string())
 print("ω RMS difference [rad/s]")
 print(omg.map(lambda v: f"{v:.1e}").to_string())
-np.rad2deg(att).to_csv(resolve(out_dir) / "ch1_kalman_agreement_deg.csv")
+io.write_csv(np.rad2deg(att), resolve(out_dir) / "ch1_kalman_agreement_deg.csv")
 # %% [markdown]
 # ## Process-noise tuning (NIS-based, `recon.estimation.kalman.tune_process_noise`)
 # Every density of `methods.kalman.process_noise` scaled by 0.1, 1 and 10 on the first `tuning_span_s`:

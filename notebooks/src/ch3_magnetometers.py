@@ -20,6 +20,7 @@ from recon import io, plots
 from recon import magnetometers as mm
 from recon.paths import resolve
 
+lock = io.output_lock(out_dir)  # one run per out_dir at a time: held until the kernel exits
 plots.use_style()
 cfg, tel, _, _ = io.load_run(telemetry, params, start, duration_s)
 print(f"{cfg.satellite}: keys filled from the schema's defaults:", ", ".join(cfg.defaulted) or "none")
