@@ -23,7 +23,7 @@ TELEMETRY ?= data/foton_m3/telemetry.nc
 PARAMS    ?= params/foton_m3.yaml
 OUT       ?= reports
 KERNEL    := recon
-NOTEBOOKS := 00_models 01_data ch3_magnetometers ch1_lsq ch1_kalman  # ch3 first: ch1 takes its recommended sensors; ch1_kalman compares with lsq_dynamic
+NOTEBOOKS := 00_models 01_data ch3_magnetometers ch1_lsq ch1_kalman microaccel agreement  # ch3 first: its screening; then each needs those before it
 
 .PHONY: help setup test test-all lint notebooks data reports bench clean
 
@@ -54,13 +54,16 @@ notebooks: $(STAMP) ## rebuild notebooks/*.ipynb from notebooks/src/*.py (jupyte
 data: $(STAMP) ## (re)generate the simulated data sets that are missing
 	$(PY) -m recon.simulate --all --missing-only
 
-reports: $(STAMP) data ## run every chapter notebook on TELEMETRY/PARAMS, products to OUT
+reports: $(STAMP) data ## run every chapter notebook on TELEMETRY/PARAMS, products to OUT, then OUT/index.html
 	@mkdir -p $(OUT)
+	@rm -f $(OUT)/timings.txt
 	@for nb in $(NOTEBOOKS); do \
-	  echo "== $$nb"; \
+	  echo "== $$nb"; t0=$$(date +%s); \
 	  $(PY) -m papermill -k $(KERNEL) --cwd notebooks notebooks/$$nb.ipynb $(OUT)/$$nb.ipynb \
 	    -p telemetry $(abspath $(TELEMETRY)) -p params $(abspath $(PARAMS)) -p out_dir $(abspath $(OUT)) || exit 1; \
+	  echo "$$nb $$(( $$(date +%s) - t0 ))" >> $(OUT)/timings.txt; \
 	done
+	$(PY) tools/make_index.py $(OUT) --telemetry $(TELEMETRY) --params $(PARAMS)
 
 bench: $(STAMP) ## speed benchmarks (ratios against a baseline in the same process)
 	$(PY) -m recon.bench

@@ -57,7 +57,8 @@ def to_body(q, u):
     u (..., 3). The compiled :func:`_to_body` is the same formula for one vector."""
     q, u = np.asarray(q, dtype=float), np.asarray(u, dtype=float)
     q0, qv = q[..., :1], q[..., 1:]
-    return (q0 * q0 - np.sum(qv * qv, -1, keepdims=True)) * u + 2.0 * np.sum(qv * u, -1, keepdims=True) * qv - 2.0 * q0 * np.cross(qv, u)
+    return ((q0 * q0 - np.sum(qv * qv, -1, keepdims=True)) * u + 2.0 * np.sum(qv * u, -1, keepdims=True) * qv
+            - 2.0 * q0 * np.cross(qv, u))
 
 
 def to_body_jacobian(q, u):

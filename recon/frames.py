@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import quaternion as quat
-from .constants import OMEGA_EARTH, OMEGA_EARTH_VECTOR, WGS84_A, WGS84_F
+from .constants import OMEGA_EARTH_VECTOR, WGS84_A, WGS84_F
 from .epochs import julian_date
 
 __all__ = ["rot1", "rot2", "rot3", "gmst", "inertial_to_greenwich", "greenwich_to_inertial", "teme_to_greenwich",

@@ -28,7 +28,8 @@ def _spherical_to_greenwich(br, bt, bp, theta, phi):
 
 def _check_dates(years):
     if np.any(~np.isfinite(years)) or np.any(years < IGRF_FIRST_YEAR) or np.any(years > IGRF_LAST_YEAR):
-        raise ValueError(f"IGRF-14 covers {IGRF_FIRST_YEAR:.0f}–{IGRF_LAST_YEAR:.0f}; got dates {np.nanmin(years):.3f}…{np.nanmax(years):.3f}")
+        raise ValueError(f"IGRF-14 covers {IGRF_FIRST_YEAR:.0f}–{IGRF_LAST_YEAR:.0f}; "
+                         f"got dates {np.nanmin(years):.3f}…{np.nanmax(years):.3f}")
 
 
 def _datetime(year):

@@ -22,8 +22,8 @@ from scipy.integrate import solve_ivp
 from . import dynamics
 from . import quaternion as quat
 
-__all__ = ["N_Z", "Z_NAMES", "Z_UNITS", "Z_ATTITUDE", "Z_OMEGA", "Z_THETA", "AttitudeSolution", "initial_sensitivity",
-           "integrate_attitude"]
+__all__ = ["N_Z", "Z_NAMES", "Z_UNITS", "Z_ATTITUDE", "Z_OMEGA", "Z_THETA", "MAX_RATE_RAD_S", "MAX_NFEV", "AttitudeSolution",
+           "initial_sensitivity", "integrate_attitude"]
 
 N_Z = 6 + dynamics.N_PARAM
 Z_NAMES = ("dphi1", "dphi2", "dphi3", "omega1", "omega2", "omega3") + dynamics.PARAM_NAMES
@@ -32,6 +32,12 @@ Z_UNITS = ("rad",) * 3 + ("rad s-1",) * 3 + dynamics.PARAM_UNITS
 Z_ATTITUDE = slice(0, 3)
 Z_OMEGA = slice(3, 6)
 Z_THETA = slice(6, N_Z)
+#: Largest initial rate |ω0| [rad/s] accepted (≈ 57 °/s): beyond it no satellite but a diverged
+#: estimate or bad data — and DOP853's cost grows with the rate (≈ 1.7e5 evaluations for 6200 s at 1 rad/s).
+MAX_RATE_RAD_S = 1.0
+#: Default cap on right-hand-side evaluations of one integration (≈ 8 times the 2.4e5 of the whole
+#: simulated 12-day Foton M-3 flight); beyond it the integration stops with a RuntimeError.
+MAX_NFEV = 2_000_000
 
 
 @dataclass
@@ -83,14 +89,15 @@ def initial_sensitivity(q_ref):
 
 def integrate_attitude(body: dynamics.RigidBody, env, t0, q0, w0, theta, t1, *, sensitivities=True,
                        rtol=1e-10, atol_q=1e-13, atol_w=1e-15, atol_s=1e-9, epoch=None,
-                       max_step=np.inf, columns=None) -> AttitudeSolution:
+                       max_step=np.inf, columns=None, max_rate=MAX_RATE_RAD_S, max_nfev=MAX_NFEV) -> AttitudeSolution:
     """Integrate from (q0, ω0) at t0 to t1 (either direction); DOP853 with dense output.
 
     ``columns`` (indices or a boolean mask over the 18 components of z) limits the variational
     equations to the parameters being estimated; the others' sensitivities read as zero.
 
-    Raises ``ValueError`` on non-finite input and ``RuntimeError`` if the integrator cannot
-    finish the interval.
+    Raises ``ValueError`` on non-finite input or a non-physical initial rate (|ω0| > ``max_rate``
+    rad/s) and ``RuntimeError`` if the integrator cannot finish the interval, or not within
+    ``max_nfev`` right-hand-side evaluations.
     """
     q0 = np.asarray(q0, float)
     w0 = np.asarray(w0, float)
@@ -99,6 +106,10 @@ def integrate_attitude(body: dynamics.RigidBody, env, t0, q0, w0, theta, t1, *, 
         raise ValueError(f"q0, ω0, θ must have 4, 3 and {dynamics.N_PARAM} components")
     if not (np.all(np.isfinite(q0)) and np.all(np.isfinite(w0)) and np.all(np.isfinite(theta))):
         raise ValueError(f"non-finite initial state or parameters: q0={q0}, ω0={w0}, θ={theta}")
+    if np.linalg.norm(w0) > max_rate:
+        w_abs = float(np.linalg.norm(w0))
+        raise ValueError(f"non-physical initial rate |ω0| = {w_abs:.3g} rad/s ({np.rad2deg(w_abs):.3g} °/s), "
+                         f"above {max_rate:g} rad/s")
     if not np.isfinite(t1 - t0) or t1 == t0:
         raise ValueError(f"bad integration interval {t0}…{t1}")
     if env is not None:
@@ -126,7 +137,17 @@ def integrate_attitude(body: dynamics.RigidBody, env, t0, q0, w0, theta, t1, *, 
         def fun(t, y):
             return dynamics.rhs(t, y, theta, body, env)
 
-    sol = solve_ivp(fun, (float(t0), float(t1)), y0, method="DOP853", rtol=rtol, atol=atol,
+    nfev = 0
+
+    def counted(t, y):
+        nonlocal nfev
+        nfev += 1
+        if nfev > max_nfev:
+            raise RuntimeError(f"attitude integration stopped at t = {t:.1f} s (target {t1}): more than {max_nfev:.3g} "
+                               f"right-hand-side evaluations (|ω| = {np.linalg.norm(y[4:7]):.3g} rad/s)")
+        return fun(t, y)
+
+    sol = solve_ivp(counted, (float(t0), float(t1)), y0, method="DOP853", rtol=rtol, atol=atol,
                     dense_output=True, max_step=max_step)
     if sol.status != 0:
         raise RuntimeError(f"attitude integration stopped at t = {sol.t[-1]:.1f} s (target {t1}): {sol.message}")

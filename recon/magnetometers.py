@@ -37,6 +37,9 @@ def analyse_all_pairs(tel, params, *, window_s=None, sliding=False, magnitude_ch
     """
     import xarray as xr
 
+    from .io import check_plausibility
+
+    tel = check_plausibility(tel, params)  # unit mistakes are errors; non-physical samples rejected (NaN) and counted
     pa = analyse_pairs(tel, params, window_s=window_s, sliding=sliding, magnitude_check=magnitude_check)
     a, sensors, flags, reasons, bounds, epoch = pa.arrays, pa.sensors, pa.flags, pa.reasons, pa.bounds, pa.epoch
     mag_rms = a["mag_rms"]
@@ -52,15 +55,18 @@ def analyse_all_pairs(tel, params, *, window_s=None, sliding=False, magnitude_ch
          "bias_difference_sigma": (("pair", "interval", "axis"), dsig_i, {"units": "nT"}),
          "residual_rms_interval": (("pair", "interval"), rms_i, {"units": "nT"}),
          "rotation_sigma": (("pair", "interval"), sig_i, {"units": "rad", "long_name": "1-σ rotation angle of B"}),
-         "singular_values": (("pair", "interval", "sv"), sv_i, {"units": "nT", "long_name": "RMS spread of centred sensor-2 data"}),
+         "singular_values": (("pair", "interval", "sv"), sv_i,
+                             {"units": "nT", "long_name": "RMS spread of centred sensor-2 data"}),
          "rejected": (("pair", "interval"), rej_i, {"long_name": "samples rejected as outliers"}),
          "status": (("pair", "interval"), status_i),
          "interval_start": ("interval", np.array([epoch + np.timedelta64(int(lo * 1e9), "ns") for lo, _ in bounds])),
          "interval_end": ("interval", np.array([epoch + np.timedelta64(int(hi * 1e9), "ns") for _, hi in bounds])),
          "sensor_flag": ("sensor", np.array([flags[s] for s in sensors], dtype=np.int8), {"long_name": "1 = do not use"}),
          "screening_reason": ("sensor", np.array([reasons[s] for s in sensors])),
-         "magnitude_residual_rms": ("sensor", np.array([np.nan if mag_rms is None else mag_rms[s] for s in sensors]), {"units": "nT"}),
-         "magnitude_fit_bias": (("sensor", "axis"), mag_bias, {"units": "nT", "long_name": "median over intervals of the attitude-independent bias fit"})},
+         "magnitude_residual_rms": ("sensor", np.array([np.nan if mag_rms is None else mag_rms[s] for s in sensors]),
+                                    {"units": "nT"}),
+         "magnitude_fit_bias": (("sensor", "axis"), mag_bias,
+                                {"units": "nT", "long_name": "median over intervals of the attitude-independent bias fit"})},
         coords={"pair": names, "sensor": sensors, "axis": ["x", "y", "z"], "interval": np.arange(n_i)},
         attrs={"recommended_sensors": " ".join(pa.recommended), "no_data_sensors": " ".join(pa.no_data),
                "span_start": str(tel["time_mag"].values[0]), "span_end": str(tel["time_mag"].values[-1]),

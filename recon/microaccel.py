@@ -72,7 +72,8 @@ def sigma(q, omega, attitude_sigma_rad, omega_sigma_rad_s, r_greenwich_m, v_gree
     w = np.asarray(omega, float)
     # ∂[−ω × (ω × ρ)]/∂ω = −(ω ρᵀ + (ω·ρ) I − 2 ρ ωᵀ)
     wr = w @ rho_pt.T
-    j_w = -(w[:, None, :, None] * rho_pt[None, :, None, :] + wr[..., None, None] * np.eye(3) - 2.0 * rho_pt[None, :, :, None] * w[:, None, None, :])
+    j_w = -(w[:, None, :, None] * rho_pt[None, :, None, :] + wr[..., None, None] * np.eye(3)
+            - 2.0 * rho_pt[None, :, :, None] * w[:, None, None, :])
     var = (np.einsum("npij,nj->npi", j_att**2, np.asarray(attitude_sigma_rad, float) ** 2)
            + np.einsum("npij,nj->npi", j_w**2, np.asarray(omega_sigma_rad_s, float) ** 2))
     return np.sqrt(var)
@@ -88,7 +89,8 @@ def points_from_params(params):
         raise ValueError("the parameter file has no `experiments: {NAME: [x, y, z]}`: no point to compute microaccelerations at")
     names = list(exp)
     pts = np.array([exp[n] for n in names], float).reshape(len(names), 3)
-    far = [f"{n} ({np.linalg.norm(p):.1f} m)" for n, p in zip(names, pts, strict=True) if np.linalg.norm(p) > MAX_POINT_DISTANCE_M]
+    far = [f"{n} ({np.linalg.norm(p):.1f} m)" for n, p in zip(names, pts, strict=True)
+           if np.linalg.norm(p) > MAX_POINT_DISTANCE_M]
     if far:
         raise ValueError(f"experiment points farther than {MAX_POINT_DISTANCE_M:g} m from the centre of mass, outside any "
                          f"plausible capsule: {', '.join(far)}")
@@ -120,7 +122,8 @@ def from_product(product, params, orbit, density, *, points=None, times=None):
         times = np.asarray(times, dtype="datetime64[ns]")
         t_p = product["time"].values
         if times.min() < t_p[0] or times.max() > t_p[-1]:
-            raise ValueError(f"the span {times.min()} … {times.max()} is not covered by the source product ({t_p[0]} … {t_p[-1]})")
+            raise ValueError(f"the span {times.min()} … {times.max()} is not covered by the source product "
+                             f"({t_p[0]} … {t_p[-1]})")
         product = product.sel(time=times)
     ok = np.all(np.isfinite(product["quaternion"].values), axis=1) & np.all(np.isfinite(product["omega_dot"].values), axis=1)
     prod = product.isel(time=np.flatnonzero(ok))
@@ -136,7 +139,8 @@ def from_product(product, params, orbit, density, *, points=None, times=None):
     dims = ("time", "point", "axis")
     unit = {"units": "m s-2"}
     ds = xr.Dataset(
-        {"microacceleration": (dims, out["total"], {**unit, "long_name": "quasi-static microacceleration b = g(P) - w(P), body axes"}),
+        {"microacceleration": (dims, out["total"],
+                               {**unit, "long_name": "quasi-static microacceleration b = g(P) - w(P), body axes"}),
          "accel_gravity_gradient": (dims, out["gravity_gradient"], {**unit, "long_name": "(mu/R^3) [3 (e.rho) e - rho]"}),
          "accel_rotation": (dims, out["rotation"], {**unit, "long_name": "-omega_dot x rho - omega x (omega x rho)"}),
          "accel_aerodynamic": (dims, out["aerodynamic"], {**unit, "long_name": "-F_aero/m = +1/2 c rho_a |v| v"}),

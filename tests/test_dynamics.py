@@ -83,7 +83,8 @@ def test_gravity_gradient_jacobi_integral():
     gamma_n = quat.rotate_inverse(q, h / np.linalg.norm(h, axis=1, keepdims=True))
     inertia, n = body.inertia_kgm2, orb.n
     wr = w - n * gamma_n
-    jac = 0.5 * np.sum(inertia * wr**2, 1) + 1.5 * n**2 * np.sum(inertia * gamma_r**2, 1) - 0.5 * n**2 * np.sum(inertia * gamma_n**2, 1)
+    jac = (0.5 * np.sum(inertia * wr**2, 1) + 1.5 * n**2 * np.sum(inertia * gamma_r**2, 1)
+           - 0.5 * n**2 * np.sum(inertia * gamma_n**2, 1))
     scale = 0.5 * np.sum(inertia * w0**2)
     drift = np.abs(jac - jac[0]).max() / scale
     print(f"gravity-gradient Jacobi integral over 3 orbits: drift {drift:.1e} of the kinetic energy")
@@ -177,4 +178,5 @@ def test_bad_input():
         integrate.integrate_attitude(body, None, 0.0, Q0, [0, 0], np.zeros(dynamics.N_PARAM), 10.0)
     env_short = Environment.from_orbit(CircularOrbit(6.7e6, 1.0, EPOCH), 0.0, 100.0, field=False, margin_s=0)
     with pytest.raises(ValueError, match="outside the environment"):
-        integrate.integrate_attitude(dynamics.RigidBody([600.0, 2400.0, 2500.0]), env_short, 0.0, Q0, W0, np.zeros(dynamics.N_PARAM), 500.0)
+        integrate.integrate_attitude(dynamics.RigidBody([600.0, 2400.0, 2500.0]), env_short, 0.0, Q0, W0,
+                                     np.zeros(dynamics.N_PARAM), 500.0)

@@ -24,8 +24,8 @@ QUIET = {"methods": {"kalman": {"process_noise": {k: 1e-12 for k in (
 
 def _segment(scenario, meas, **cfg_changes):
     params = SatelliteParams.from_dict({**_cfg(), **cfg_changes})
-    return Segment(params=params, telemetry=None, epoch=EPOCH, t_first=0.0, t_last=float(scenario.t1), sensors=SensorModel.from_params(params),
-                   meas=meas, orbit=None, make_env=lambda a, b: scenario.env)
+    return Segment(params=params, telemetry=None, epoch=EPOCH, t_first=0.0, t_last=float(scenario.t1),
+                   sensors=SensorModel.from_params(params), meas=meas, orbit=None, make_env=lambda a, b: scenario.env)
 
 
 def _true_state(scenario, layout, t, q_ref):

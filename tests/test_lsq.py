@@ -92,7 +92,8 @@ def test_vectorised_rotation_and_jacobian_equal_the_compiled_kernels():
 def test_selected_sensitivity_columns_equal_the_full_ones(scenario):
     free = _model().free
     full = integrate.integrate_attitude(scenario.body, scenario.env, 0.0, scenario.q0, scenario.w0, THETA_TRUE, 900.0)
-    part = integrate.integrate_attitude(scenario.body, scenario.env, 0.0, scenario.q0, scenario.w0, THETA_TRUE, 900.0, columns=free)
+    part = integrate.integrate_attitude(scenario.body, scenario.env, 0.0, scenario.q0, scenario.w0, THETA_TRUE, 900.0,
+                                        columns=free)
     t = np.linspace(0.0, 900.0, 7)
     assert np.allclose(part.sensitivity(t)[..., free], full.sensitivity(t)[..., free], rtol=1e-6, atol=1e-9)
     assert np.all(part.sensitivity(t)[..., ~free] == 0.0)
@@ -105,7 +106,7 @@ def test_centred_residual_jacobian_against_finite_differences(scenario):
     guess = _near_truth(scenario, model, np.random.default_rng(4))
     problem = DynamicProblem(model, scenario.env, 0.0, 900.0, rtol=1e-11)
     ev = problem.evaluate(guess, meas, model.free)
-    r, jr = ev.r, ev.jac
+    jr = ev.jac
     scale = np.array([1e-5] * 3 + [1e-7] * 3 + [1e-3] * 3 + [1e-3] * 3 + [1e-2] * 3 + [1e-7] * 3)[model.free]
     for j in range(int(model.free.sum())):
         dz = np.zeros(int(model.free.sum()))
@@ -201,8 +202,8 @@ def test_bad_intervals_get_a_status_not_an_answer(scenario, foton_orbit):
     still = Scenario(foton_orbit, duration_s=240.0, w0_deg_s=(0.0, 0.0, 0.0), seed=3)
     cfg = _cfg(estimate_p=(True, True, True), estimate_m=(True, True, True), estimate_m0=(True, True, True))
     m2 = DynamicModel.from_params(SatelliteParams.from_dict(cfg))
-    fit = fit_interval(m2, still.env, still.measurements(rng), InitialState(0.0, still.q0, still.w0, m2.theta_prior.copy()), still.t1,
-                           LsqSettings(min_samples=20))
+    fit = fit_interval(m2, still.env, still.measurements(rng), InitialState(0.0, still.q0, still.w0, m2.theta_prior.copy()),
+                       still.t1, LsqSettings(min_samples=20))
     assert fit.status == Status.UNOBSERVABLE, (fit.status, fit.condition)
 
 

@@ -6,6 +6,7 @@ higher-fidelity simulator (NRLMSIS instead of GOST, 30×30 field, misaligned sen
 
 import numpy as np
 import pytest
+
 from recon import load_params, simulate, validation
 from recon.estimation import lsq_dynamic
 from recon.paths import resolve
@@ -31,7 +32,8 @@ def test_fig1_accuracy_against_truth(fig1):
     joints = np.rad2deg(prod.overlap_rms_angle.values[1:])
     noise = np.array([cfg.magnetometers[s].noise_nT for s in SENSORS])
     rms = np.sqrt(np.mean(prod.residual_rms.values ** 2, axis=(0, 2)))
-    print(f"\nFig. 1 span: attitude error RMS {np.rad2deg(validation.rms(ang)):.3f}°, ω error RMS {validation.rms(dw):.2e} rad/s; "
+    print(f"\nFig. 1 span: attitude error RMS {np.rad2deg(validation.rms(ang)):.3f}°, "
+          f"ω error RMS {validation.rms(dw):.2e} rad/s; "
           f"joints RMS max {joints.max():.3f}°; residual RMS {rms.round(0)} nT vs noise {noise}")
     assert np.rad2deg(validation.rms(ang)) <= 0.1
     assert validation.rms(dw) <= 2e-5

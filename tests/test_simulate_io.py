@@ -147,7 +147,8 @@ def test_unknown_sensor_and_missing_file(tmp_path, short_flight):
 
 
 def test_csv_import(tmp_path):
-    (tmp_path / "m.csv").write_text("time,sensor,x,y,z\n2007-09-14T11:00:00Z,M1,1.0,2.0,3.0\n2007-09-14T11:00:05Z,M1,1.1,2.1,3.1\n"
+    (tmp_path / "m.csv").write_text("time,sensor,x,y,z\n2007-09-14T11:00:00Z,M1,1.0,2.0,3.0\n"
+                                    "2007-09-14T11:00:05Z,M1,1.1,2.1,3.1\n"
                                     "2007-09-14T11:00:05Z,M2,4,5,6\n")
     from tests.conftest import EPOCH  # noqa: F401
 

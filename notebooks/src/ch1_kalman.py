@@ -26,7 +26,6 @@ import pandas as pd
 import xarray as xr
 
 from recon import io, plots, validation
-from recon.epochs import seconds_since
 from recon.estimation import kalman, prepare
 from recon.paths import resolve
 

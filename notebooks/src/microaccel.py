@@ -18,12 +18,12 @@ import pandas as pd
 import xarray as xr
 
 from recon import io, microaccel, msis, plots, validation
-from recon import quaternion as quat
 from recon.epochs import seconds_since
-from recon.estimation.segment import environment_factory, telemetry_orbit
+from recon.estimation.segment import telemetry_orbit
 from recon.orbit import gost_density_function
 from recon.paths import resolve
 
+lock = io.output_lock(out_dir)  # one run per out_dir at a time: held until the kernel exits
 plots.use_style()
 cfg, tel, t0, t1 = io.load_run(telemetry, params, start, duration_s)
 src_path = resolve(out_dir) / f"{source}.nc"
@@ -99,8 +99,7 @@ if truth is not None:
                      "total within 3σ": f"{inside.mean():.1%}"})
     table = pd.DataFrame(rows)
     print(table.to_string(index=False))
-    io.write_csv(table, resolve(out_dir) / f"microaccel_vs_truth_{source}.csv") if hasattr(io, "write_csv") else table.to_csv(
-        resolve(out_dir) / f"microaccel_vs_truth_{source}.csv", index=False)
+    io.write_csv(table, resolve(out_dir) / f"microaccel_vs_truth_{source}.csv", index=False)
     fig, ax = plt.subplots(1, 1, figsize=(plots.COLUMN_IN, 2.4))
     for k, n in enumerate(names):
         ax.semilogy(hours, np.linalg.norm(ma.microacceleration.values[:, k] - true["total"][:, k], axis=1), lw=0.4, label=n)

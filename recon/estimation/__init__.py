@@ -17,7 +17,7 @@ the Chapter 3 module :mod:`recon.magnetometers`, which imports from here instead
 | :mod:`.lsq_dynamic` | Chapter 1 batch LSQ with the full motion model (``lsq_dynamic``) |
 | :mod:`.kalman` | Chapter 1 Kalman filter f1, f2 and RTS smoother on the attitude model (``kf_f1``, ``kf_f2``, ``rts``) |
 | :mod:`.kalman_products` | the filter and smoother products |
-"""
+"""  # noqa: E501
 
 from .chain import Chain, interval_bounds
 from .segment import Segment, prepare

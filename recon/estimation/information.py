@@ -923,7 +923,8 @@ def update_f2(
     def residual(x):
         if composed is not None:
             g, U, fx, A = composed(x)
-            return inn.noise.whiten(inn.y - np.asarray(g, float)[inn.keep]), inn.noise.whiten(np.asarray(U, float)[inn.keep]), (fx, A)
+            return (inn.noise.whiten(inn.y - np.asarray(g, float)[inn.keep]), inn.noise.whiten(np.asarray(U, float)[inn.keep]),
+                    (fx, A))
         # G̃_n(x) = G_n(F_n(x)),   U = ∂G̃_n/∂x = B(F_n(x)) A(x)
         fx, A = _call_model(F, x, n, "F_n", step)
         g, B = _call_model(inn.G, fx, inn.dof, "G_n", step)

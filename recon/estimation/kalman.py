@@ -68,7 +68,8 @@ from .progress import Progress
 from .sensors import field_in_sensors
 from .status import Status
 
-__all__ = ["FilterLayout", "AttitudeFilterModel", "FilterRun", "initial_estimate", "run_filter", "run_smoother", "next_f1_node", "tune_process_noise"]
+__all__ = ["FilterLayout", "AttitudeFilterModel", "FilterRun", "initial_estimate", "run_filter", "run_smoother", "next_f1_node",
+           "tune_process_noise"]
 
 F1_MIN_STEP_S, F1_MAX_STEP_S = 50.0, 100.0
 #: Gauss–Newton stops when the step is below 0.01 σ in the metric of the cost's Hessian (as the batch LSQ's step_tol)
@@ -147,8 +148,8 @@ class AttitudeFilterModel:
 
     def integrate(self, x, q_ref, t_a, t_b, sensitivities=True):
         """Motion from state x at t_a (attitude about q_ref) to t_b, with ∂(q, ω)/∂(z columns)."""
-        return integrate_attitude(self.model.body, self.env, t_a, self.start(x, q_ref), x[self.layout.omega], self.theta_full(x), t_b,
-                                  sensitivities=sensitivities, rtol=self.rtol, columns=self.layout.z_columns())
+        return integrate_attitude(self.model.body, self.env, t_a, self.start(x, q_ref), x[self.layout.omega], self.theta_full(x),
+                                  t_b, sensitivities=sensitivities, rtol=self.rtol, columns=self.layout.z_columns())
 
     def _state_columns(self, sol, t, x_start):
         """∂(q, ω)(t)/∂x_start (…, 7, dim): the z sensitivities with δφ through J_r(δφ), biases zero."""
@@ -330,7 +331,8 @@ class FilterRun:
         if smoothed:
             return self.smoothed.x, self.smoothed.cov, q_ref
         x = np.array([self.x0] + [s.update.x for s in self.steps])
-        cov = np.array([inf.Gaussian(x=self.x0, info=self.info0).covariance()] + [s.update.state.covariance() for s in self.steps])
+        cov = np.array([inf.Gaussian(x=self.x0, info=self.info0).covariance()]
+                       + [s.update.state.covariance() for s in self.steps])
         return x, cov, q_ref
 
     def to_dataset(self, **kw):
@@ -391,8 +393,8 @@ def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=N
         status = Status.OK
         pairs, y, kvar = _step_data(segment, t, t_next)
         try:
-            up, q_ref_next = _one_step(afm, variant, x, info, q_ref, t, t_next, segment.meas.t_s, pairs, y, kvar, kset, reject_sigma,
-                                       noise_scale)
+            up, q_ref_next = _one_step(afm, variant, x, info, q_ref, t, t_next, segment.meas.t_s, pairs, y, kvar, kset,
+                                       reject_sigma, noise_scale)
         except (RuntimeError, ValueError) as exc:
             up, status = None, Status.INTEGRATION_FAILED
             messages.append(f"step {t:.0f}–{t_next:.0f} s: {exc}")
@@ -445,11 +447,13 @@ def _restart_update(afm, new: Estimate0, t_a, t_b):
         return x, np.eye(len(x))
 
     pred = inf.Prediction(state=g, A=np.eye(len(new.x)), prior=g, F=f, L=np.full(len(new.x), 1e-30), step=(t_a, t_b))
-    return inf.Update(state=g, prediction=pred, variant="restart", nis=0.0, dof=0, innovation=np.zeros(0), innovation_std=np.zeros(0),
-                      standardized=np.zeros(0), mask=np.zeros(0, bool), iterations=0, converged=False, status="restart", cost=0.0)
+    return inf.Update(state=g, prediction=pred, variant="restart", nis=0.0, dof=0, innovation=np.zeros(0),
+                      innovation_std=np.zeros(0), standardized=np.zeros(0), mask=np.zeros(0, bool), iterations=0, converged=False,
+                      status="restart", cost=0.0)
 
 
-def _one_step(afm: AttitudeFilterModel, variant, x, info, q_ref, t_a, t_b, seg_t, pairs, y, kvar, kset, reject_sigma, noise_scale=1.0):
+def _one_step(afm: AttitudeFilterModel, variant, x, info, q_ref, t_a, t_b, seg_t, pairs, y, kvar, kset, reject_sigma,
+              noise_scale=1.0):
     """Predict and update one step, then re-centre; returns (update in the final chart of node n, its reference)."""
     lay = afm.layout
     sol_hat = afm.integrate(x, q_ref, t_a, t_b)
@@ -473,7 +477,8 @@ def _one_step(afm: AttitudeFilterModel, variant, x, info, q_ref, t_a, t_b, seg_t
         def G(xx):
             g, jac, _ = afm.measurement_model(xx, q_pred, t_b, t_a, seg_t, pairs)
             return g, jac
-        up = inf.update_f1(pred, y if m else None, G if m else None, kvar if m else None, reject_sigma=reject_sigma, step=(t_a, t_b), options=GN_OPTIONS)
+        up = inf.update_f1(pred, y if m else None, G if m else None, kvar if m else None, reject_sigma=reject_sigma,
+                           step=(t_a, t_b), options=GN_OPTIONS)
     else:
         def composed(xx):
             # G̃_n = G_n ∘ F_n in one forward integration from t_{n-1}: the samples and the state at t_n

@@ -71,7 +71,8 @@ def filter_product(run, *, step_s=10.0):
         sa[m], sw[m] = _state_sigma(run, sol, tk, x[k + 1], cov[k + 1])
         # ω̇ from the motion equations along the step's curve, with the node's torque parameters
         theta = run.afm.theta_full(x[k + 1])
-        wdot[m] = [dynamics.rhs(ti, np.concatenate([qi, wi]), theta, body, env)[4:7] for ti, qi, wi in zip(tk, q[m], w[m], strict=True)]
+        wdot[m] = [dynamics.rhs(ti, np.concatenate([qi, wi]), theta, body, env)[4:7]
+                   for ti, qi, wi in zip(tk, q[m], w[m], strict=True)]
     data = attitude_series(t, q / np.linalg.norm(q, axis=1, keepdims=True), w, sa, sw, seg.orbit, label=run.method)
     data["omega_dot"] = (("time", "axis"), wdot, {"units": "rad s-2", "long_name": "absolute angular acceleration in body axes, "
                                                                               "from the motion equations along the series"})
@@ -132,7 +133,8 @@ def filter_product(run, *, step_s=10.0):
     bias_sig = sig[:, lay.bias].reshape(n_nodes, lay.n_sensors, 3)
     data.update({
         "node_time": ("node", at_seconds(t_nodes, epoch), {"long_name": "filter nodes t_n"}),
-        "node_quaternion": (("node", "component"), q_ref, {"units": "1", "long_name": "attitude at the node (reference, dphi = 0)"}),
+        "node_quaternion": (("node", "component"), q_ref,
+                            {"units": "1", "long_name": "attitude at the node (reference, dphi = 0)"}),
         "node_state": (("node", "state"), x, {"long_name": "state x_n: dphi, omega, estimated theta, biases"}),
         "node_state_sigma": (("node", "state"), sig, {"long_name": "formal 1-sigma of x_n"}),
         "mag_bias": (("node", "sensor_used", "axis"), bias, {"units": "nT", "long_name": "estimated magnetometer bias"}),
@@ -143,8 +145,9 @@ def filter_product(run, *, step_s=10.0):
         "gn_iterations": ("node", iters),
         "node_jump_angle": ("node", jump_angle, {"units": "rad", "long_name": "attitude jump of the series at the node"}),
         "node_jump_omega": ("node", jump_omega, {"units": "rad s-1", "long_name": "|omega| jump of the series at the node"}),
-        "node_jump_omega_dot": ("node", jump_wdot, {"units": "rad s-2",
-                                                    "long_name": "jump of the angular acceleration at the node (its discontinuity)"}),
+        "node_jump_omega_dot": ("node", jump_wdot,
+                                {"units": "rad s-2",
+                                 "long_name": "jump of the angular acceleration at the node (its discontinuity)"}),
         "restart": ("node", restart, {"long_name": "1 = the filter restarted from a batch solution here",
                                       "flag_values": [0, 1], "flag_meanings": "continued restarted"}),
         "status": ("node", status.astype(str), {"allowed_values": " ".join(s.value for s in Status)}),
@@ -154,7 +157,8 @@ def filter_product(run, *, step_s=10.0):
     data["status_code"] = ("node", np.array([list(Status).index(Status(v)) for v in status], np.int8), flag_attributes())
     ds = xr.Dataset(data, coords={"time": at_seconds(t, epoch), "component": ["q0", "q1", "q2", "q3"], "axis": ["x", "y", "z"],
                                   "row": ["x", "y", "z"], "col": ["x", "y", "z"],
-                                  "time_mag": seg.telemetry["time_mag"].values, "sensor": [str(s) for s in seg.telemetry["sensor"].values],
+                                  "time_mag": seg.telemetry["time_mag"].values,
+                                  "sensor": [str(s) for s in seg.telemetry["sensor"].values],
                                   "sensor_used": list(seg.sensors.sensors), "node": np.arange(n_nodes), "state": names},
                     attrs={"epoch": np.datetime_as_string(epoch), "sensors_used": " ".join(seg.sensors.sensors),
                            "sensor_selection": seg.sensor_selection,

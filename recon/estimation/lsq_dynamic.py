@@ -37,8 +37,8 @@ from ..integrate import Z_ATTITUDE, Z_NAMES, Z_OMEGA, Z_THETA, Z_UNITS, integrat
 from .chain import Chain, blended_state, interval_bounds, owners
 from .engine import Evaluation, IntervalFit, fit_with_rejection, refine, with_overrides
 from .first_stage import distinct_candidates, kinematic_candidates
-from .progress import Progress
 from .products import attitude_series, interval_series, interval_tables, sample_residuals, sensor_mountings
+from .progress import Progress
 from .sensors import Measurements, SensorModel, centred_residuals, field_in_sensors
 from .status import Status
 
@@ -331,7 +331,8 @@ def product(chain: Chain, *, step_s=10.0):
     ds = xr.Dataset(data, coords={"time": at_seconds(t, epoch), "component": ["q0", "q1", "q2", "q3"], "axis": ["x", "y", "z"],
                                   "time_mag": tel["time_mag"].values, "sensor": names, "sensor_used": list(model.sensors.sensors),
                                   "interval": np.arange(len(fits)), "parameter": list(Z_NAMES), "parameter2": list(Z_NAMES),
-                                  "sample": np.arange(data["interval_time"][1].shape[1]), "row": ["x", "y", "z"], "col": ["x", "y", "z"]},
+                                  "sample": np.arange(data["interval_time"][1].shape[1]), "row": ["x", "y", "z"],
+                                  "col": ["x", "y", "z"]},
                     attrs={"epoch": np.datetime_as_string(epoch), "sensors_used": " ".join(model.sensors.sensors),
                            "sensor_selection": seg.sensor_selection})
     ds["estimate"].attrs["long_name"] = "z at the interval start: dphi (0 at the solution), omega0, theta"

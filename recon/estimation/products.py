@@ -15,13 +15,15 @@ from ..epochs import at_seconds, seconds_since
 from .chain import overlap_mismatch, owners
 from .status import Status, flag_attributes
 
-__all__ = ["attitude_series", "sample_residuals", "sensor_mountings", "interval_tables", "interval_series", "owner_function", "ANGLE_ATTRS"]
+__all__ = ["attitude_series", "sample_residuals", "sensor_mountings", "interval_tables", "interval_series", "owner_function",
+           "ANGLE_ATTRS"]
 
 ANGLE_ATTRS = {
     "gamma": {"units": "rad", "long_name": "angle gamma: third rotation, about x1, from the orbital frame Z to the body frame x",
               "definition": "Z -> x by delta + pi/2 about Z2, then beta about the new Z3, then gamma about the new Z1 = x1"},
     "delta": {"units": "rad", "long_name": "angle delta: first rotation (delta + pi/2) about the orbit normal Z2"},
-    "beta": {"units": "rad", "long_name": "angle beta: second rotation, about the new Z3; pi/2 - |beta| is x1 to the orbit normal"},
+    "beta": {"units": "rad",
+             "long_name": "angle beta: second rotation, about the new Z3; pi/2 - |beta| is x1 to the orbit normal"},
 }
 
 
@@ -38,11 +40,13 @@ def attitude_series(t_s, q, w, attitude_sigma, omega_sigma, orbit, label=""):
         gam[good], dlt[good], bet[good] = frames.quaternion_to_angles(q[good], r[good], v[good])
     sfx = f" ({label})" if label else ""
     return {
-        "quaternion": (("time", "component"), q, {"units": "1", "long_name": f"body x relative to Greenwich Y, scalar first{sfx}"}),
+        "quaternion": (("time", "component"), q,
+                       {"units": "1", "long_name": f"body x relative to Greenwich Y, scalar first{sfx}"}),
         "omega": (("time", "axis"), w, {"units": "rad s-1", "long_name": f"absolute angular velocity in body axes{sfx}"}),
         "gamma": ("time", gam, ANGLE_ATTRS["gamma"]), "delta": ("time", dlt, ANGLE_ATTRS["delta"]),
         "beta": ("time", bet, ANGLE_ATTRS["beta"]),
-        "attitude_sigma": (("time", "axis"), attitude_sigma, {"units": "rad", "long_name": "formal 1-sigma, body-frame small angles"}),
+        "attitude_sigma": (("time", "axis"), attitude_sigma,
+                           {"units": "rad", "long_name": "formal 1-sigma, body-frame small angles"}),
         "omega_sigma": (("time", "axis"), omega_sigma, {"units": "rad s-1", "long_name": "formal 1-sigma"}),
     }
 
@@ -50,7 +54,8 @@ def attitude_series(t_s, q, w, attitude_sigma, omega_sigma, orbit, label=""):
 def sensor_mountings(sensors, mounts):
     """The nominal mounting matrix of each used sensor as a product variable."""
     return {"sensor_to_body": (("sensor_used", "row", "col"), np.asarray(mounts, float),
-                               {"units": "1", "long_name": "nominal mounting matrix of each used magnetometer: v_body = M v_sensor"})}
+                               {"units": "1",
+                                "long_name": "nominal mounting matrix of each used magnetometer: v_body = M v_sensor"})}
 
 
 def sample_residuals(tel, epoch, t_a, t_b, sensors_used, owner, fits, model_field, sample_times):
@@ -82,7 +87,8 @@ def sample_residuals(tel, epoch, t_a, t_b, sensors_used, owner, fits, model_fiel
         pos = np.clip(pos, 0, max(sub.sum() - 1, 0))
         if fit.rejected is not None and len(fit.rejected):
             rejected[np.ix_(np.flatnonzero(m), idx)] = fit.rejected[pos].astype(np.int8)
-    out = {"residual": (("time_mag", "sensor", "axis"), residual, {"units": "nT", "long_name": "measured minus model minus bias"}),
+    out = {"residual": (("time_mag", "sensor", "axis"), residual,
+                        {"units": "nT", "long_name": "measured minus model minus bias"}),
            "rejected": (("time_mag", "sensor"), rejected, {"long_name": "1 = rejected as an outlier (k-sigma) or unused",
                                                              "flag_values": [0, 1], "flag_meanings": "used rejected_or_unused"})}
     return out, in_seg
@@ -101,8 +107,8 @@ def interval_tables(fits, epoch, n_sensors, parameter_names, estimate_of, initia
     q0 = np.full((n_i, 4), np.nan)
     bias = np.full((n_i, n_sensors, 3), np.nan)
     rms = np.full((n_i, n_sensors, 3), np.nan)
-    stats = {k: np.full(n_i, np.nan) for k in ("phi", "weighted_rms", "condition", "max_correlation", "overlap_max", "overlap_rms",
-                                               "overlap_omega_rms")}
+    stats = {k: np.full(n_i, np.nan) for k in ("phi", "weighted_rms", "condition", "max_correlation", "overlap_max",
+                                               "overlap_rms", "overlap_omega_rms")}
     ints = {k: np.zeros(n_i, int) for k in ("iterations", "n_used", "n_rejected", "global_stage")}
     status, messages = [], []
     for k, fit in enumerate(fits):
@@ -123,11 +129,13 @@ def interval_tables(fits, epoch, n_sensors, parameter_names, estimate_of, initia
         if k > 0:
             stats["overlap_max"][k], stats["overlap_rms"][k], stats["overlap_omega_rms"][k] = overlap_mismatch(fits[k - 1], fit)
     return {
-        "mag_bias": (("interval", "sensor_used", "axis"), bias, {"units": "nT", "long_name": "estimated bias, residual mean (2)"}),
+        "mag_bias": (("interval", "sensor_used", "axis"), bias,
+                     {"units": "nT", "long_name": "estimated bias, residual mean (2)"}),
         "residual_rms": (("interval", "sensor_used", "axis"), rms, {"units": "nT"}),
         "interval_start": ("interval", at_seconds(np.array([f.t0 for f in fits]), epoch)),
         "interval_end": ("interval", at_seconds(np.array([f.t1 for f in fits]), epoch)),
-        "status": ("interval", np.array(status), {"long_name": "fit status", "allowed_values": " ".join(s.value for s in Status)}),
+        "status": ("interval", np.array(status),
+                   {"long_name": "fit status", "allowed_values": " ".join(s.value for s in Status)}),
         "status_code": ("interval", np.array([list(Status).index(Status(v)) for v in status], np.int8), flag_attributes()),
         "status_message": ("interval", np.array(messages, dtype=str), {"long_name": "why the fit has its status"}),
         "phi": ("interval", stats["phi"], {"long_name": "Phi (2) at the solution, weighted by 1/sigma^2"}),
@@ -136,13 +144,15 @@ def interval_tables(fits, epoch, n_sensors, parameter_names, estimate_of, initia
         "max_correlation": ("interval", stats["max_correlation"]),
         "iterations": ("interval", ints["iterations"]), "n_used": ("interval", ints["n_used"]),
         "n_rejected": ("interval", ints["n_rejected"]), "global_stage": ("interval", ints["global_stage"].astype(np.int8)),
-        "overlap_max_angle": ("interval", stats["overlap_max"], {"units": "rad", "long_name": "max attitude mismatch with the previous interval"}),
+        "overlap_max_angle": ("interval", stats["overlap_max"],
+                              {"units": "rad", "long_name": "max attitude mismatch with the previous interval"}),
         "overlap_rms_angle": ("interval", stats["overlap_rms"], {"units": "rad"}),
         "overlap_omega_rms": ("interval", stats["overlap_omega_rms"], {"units": "rad s-1"}),
         "initial_quaternion": (("interval", "component"), q0),
         "estimate": (("interval", "parameter"), est),
         "estimate_sigma": (("interval", "parameter"), np.sqrt(np.diagonal(cov, axis1=1, axis2=2))),
-        "covariance": (("interval", "parameter", "parameter2"), cov, {"long_name": "formal covariance sigma^2 (J^T J)^-1, NaN = fixed"}),
+        "covariance": (("interval", "parameter", "parameter2"), cov,
+                       {"long_name": "formal covariance sigma^2 (J^T J)^-1, NaN = fixed"}),
     }
 
 

@@ -27,8 +27,8 @@ from .. import quaternion as quat
 from .first_stage import attitude_independent_bias, wahba_rotation
 from .status import Status
 
-__all__ = ["PairFit", "PairAnalysis", "align", "fit_pair", "resample", "rotation_angle_deg", "intervals", "screen", "analyse_pairs",
-           "MIN_SENSOR_SAMPLES"]
+__all__ = ["PairFit", "PairAnalysis", "align", "fit_pair", "resample", "rotation_angle_deg", "intervals", "screen",
+           "analyse_pairs", "MIN_SENSOR_SAMPLES"]
 
 #: a sensor with fewer valid samples than this over the analysed span is "no data"
 MIN_SENSOR_SAMPLES = 30
@@ -237,8 +237,10 @@ def analyse_pairs(tel, params, *, window_s=None, sliding=False, magnitude_check=
         for j, (lo, hi) in enumerate(bounds):
             m = (t >= lo) & (t <= hi)
             f = fit_pair(mag[m, a], mag[m, b], min_singular_ratio=min_ratio)
-            rot_i[k, j], dlt_i[k, j], rms_i[k, j], sig_i[k, j] = f.rotation, f.bias_difference_nT, f.residual_rms_nT, f.rotation_sigma_rad
-            dsig_i[k, j], sv_i[k, j], rej_i[k, j], status_i[k, j] = f.bias_sigma_nT, f.singular_values_nT, f.n_rejected, str(f.status)
+            rot_i[k, j], dlt_i[k, j], rms_i[k, j], sig_i[k, j] = (
+                f.rotation, f.bias_difference_nT, f.residual_rms_nT, f.rotation_sigma_rad)
+            dsig_i[k, j], sv_i[k, j], rej_i[k, j], status_i[k, j] = (
+                f.bias_sigma_nT, f.singular_values_nT, f.n_rejected, str(f.status))
         # whole-span estimate: the median-RMS interval's fit is not enough for a drifting sensor;
         # fit all samples of the analysed intervals together
         m = np.zeros(len(t), bool)
@@ -279,6 +281,7 @@ def analyse_pairs(tel, params, *, window_s=None, sliding=False, magnitude_check=
         for s in (sensors[a], sensors[b]):
             if s in no_data:
                 status_i[k] = Status.NO_DATA.value
-    arrays = {"rot": rot, "dlt": dlt, "rms": rms, "rot_i": rot_i, "dlt_i": dlt_i, "rms_i": rms_i, "sig_i": sig_i, "dsig_i": dsig_i,
-              "sv_i": sv_i, "rej_i": rej_i, "status_i": status_i.astype(str), "mag_rms": mag_rms, "mag_bias": mag_bias}
+    arrays = {"rot": rot, "dlt": dlt, "rms": rms, "rot_i": rot_i, "dlt_i": dlt_i, "rms_i": rms_i, "sig_i": sig_i,
+              "dsig_i": dsig_i, "sv_i": sv_i, "rej_i": rej_i, "status_i": status_i.astype(str), "mag_rms": mag_rms,
+              "mag_bias": mag_bias}
     return PairAnalysis(epoch, sensors, names, bounds, arrays, flags, reasons, no_data)

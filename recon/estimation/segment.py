@@ -103,7 +103,6 @@ def select_sensors(tel, params, t_span, *, sensors=None, pair_product=None, scre
     never used silently.
     """
     import logging
-
     from pathlib import Path
 
     from ..params import load_params
@@ -167,11 +166,12 @@ def prepare(telemetry, params, *, start=None, duration_s=None, sensors=None, pai
         A ``magnetometer_pair.nc``.
     """
     from ..epochs import as_datetime64
-    from ..io import read_telemetry
+    from ..io import check_plausibility, read_telemetry
     from ..params import load_params
 
     params = load_params(params)
     tel = telemetry if hasattr(telemetry, "data_vars") else read_telemetry(telemetry, params)
+    tel = check_plausibility(tel, params)  # unit mistakes are errors; non-physical samples rejected (NaN) and counted
     times = tel["time_mag"].values
     epoch = as_datetime64(times[0] if start is None else start)
     if duration_s is not None and not float(duration_s) > 0:

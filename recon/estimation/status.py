@@ -8,12 +8,12 @@ integer status variable.
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 
 __all__ = ["Status", "flag_attributes"]
 
 
-class Status(str, Enum):
+class Status(StrEnum):
     """Outcome of one fit (an interval, a filter step, a sensor pair)."""
 
     OK = "ok"
