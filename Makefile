@@ -23,7 +23,7 @@ TELEMETRY ?= data/foton_m3/telemetry.nc
 PARAMS    ?= params/foton_m3.yaml
 OUT       ?= reports
 KERNEL    := recon
-NOTEBOOKS := 00_models 01_data ch3_magnetometers ch1_lsq ch1_kalman microaccel agreement  # ch3 first: its screening; then each needs those before it
+NOTEBOOKS := 00_models 01_data ch3_magnetometers ch1_lsq ch1_kalman ch2_kinematic microaccel agreement  # ch3 first: its screening; then each needs those before it
 
 .PHONY: help setup test test-all lint notebooks data reports bench clean
 

@@ -17,7 +17,9 @@ body axes (the same in the inertial and body frames, since ω × ω = 0).
 
 Uncertainty (``microacceleration_sigma``): linear propagation of the reconstruction's formal
 attitude and ω σ (independent components) through ∂b/∂δθ (gravity gradient and aerodynamic
-terms turn with the attitude) and ∂b/∂ω; the σ of ω̇ is not in the products and is not included.
+terms turn with the attitude) and ∂b/∂ω, and the model error of the drag acceleration
+(``aerodynamics.drag_relative_sigma``, 25 % by default: the density model and C_D S/m, which
+dominate the total at Foton heights); the σ of ω̇ is not in the products and is not included.
 """
 
 from __future__ import annotations
@@ -54,8 +56,9 @@ def terms(q, omega, omega_dot, r_greenwich_m, v_greenwich_m_s, density_kg_m3, po
 
 
 def sigma(q, omega, attitude_sigma_rad, omega_sigma_rad_s, r_greenwich_m, v_greenwich_m_s, density_kg_m3, points_body_m,
-          ballistic_m2_kg, gm=GM_EARTH):
-    """1-σ (n, p, 3) [m/s²] of the total from the attitude and ω σ (independent components)."""
+          ballistic_m2_kg, gm=GM_EARTH, drag_relative_sigma=0.0):
+    """1-σ (n, p, 3) [m/s²] of the total from the attitude and ω σ (independent components) and the
+    relative error ``drag_relative_sigma`` of the drag acceleration (density model, C_D S/m)."""
     rho_pt = np.asarray(points_body_m, float)
     r_b = quat.rotate_inverse(q, r_greenwich_m)
     rn = np.linalg.norm(r_b, axis=-1)
@@ -75,7 +78,8 @@ def sigma(q, omega, attitude_sigma_rad, omega_sigma_rad_s, r_greenwich_m, v_gree
     j_w = -(w[:, None, :, None] * rho_pt[None, :, None, :] + wr[..., None, None] * np.eye(3)
             - 2.0 * rho_pt[None, :, :, None] * w[:, None, None, :])
     var = (np.einsum("npij,nj->npi", j_att**2, np.asarray(attitude_sigma_rad, float) ** 2)
-           + np.einsum("npij,nj->npi", j_w**2, np.asarray(omega_sigma_rad_s, float) ** 2))
+           + np.einsum("npij,nj->npi", j_w**2, np.asarray(omega_sigma_rad_s, float) ** 2)
+           + (drag_relative_sigma * a_b[:, None, :]) ** 2)
     return np.sqrt(var)
 
 
@@ -135,7 +139,8 @@ def from_product(product, params, orbit, density, *, points=None, times=None):
     out = terms(q, prod["omega"].values, prod["omega_dot"].values, r, v, rho, pts, c)
     sig = np.full(out["total"].shape, np.nan)
     if "attitude_sigma" in prod and "omega_sigma" in prod:
-        sig = sigma(q, prod["omega"].values, prod["attitude_sigma"].values, prod["omega_sigma"].values, r, v, rho, pts, c)
+        sig = sigma(q, prod["omega"].values, prod["attitude_sigma"].values, prod["omega_sigma"].values, r, v, rho, pts, c,
+                    drag_relative_sigma=float(params.aerodynamics.drag_relative_sigma))
     dims = ("time", "point", "axis")
     unit = {"units": "m s-2"}
     ds = xr.Dataset(
@@ -144,8 +149,8 @@ def from_product(product, params, orbit, density, *, points=None, times=None):
          "accel_gravity_gradient": (dims, out["gravity_gradient"], {**unit, "long_name": "(mu/R^3) [3 (e.rho) e - rho]"}),
          "accel_rotation": (dims, out["rotation"], {**unit, "long_name": "-omega_dot x rho - omega x (omega x rho)"}),
          "accel_aerodynamic": (dims, out["aerodynamic"], {**unit, "long_name": "-F_aero/m = +1/2 c rho_a |v| v"}),
-         "microacceleration_sigma": (dims, sig, {**unit, "long_name": "formal 1-sigma from the attitude and omega sigma "
-                                                 "(omega_dot sigma not included)"}),
+         "microacceleration_sigma": (dims, sig, {**unit, "long_name": "1-sigma from the attitude and omega sigma and the drag "
+                                                 "model error (omega_dot sigma not included)"}),
          "point_location": (("point", "axis"), pts, {"units": "m", "long_name": "point in body axes from the centre of mass"})},
         coords={"time": prod["time"].values, "point": names, "axis": ["x", "y", "z"]},
         attrs={"source_method": str(product.attrs.get("method", "")), "ballistic_m2_kg": c})

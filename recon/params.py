@@ -39,6 +39,8 @@ key                                                       unit        default   
 ``gyro.noise_rad_s``                                      rad/s       1e-5                   1-σ white noise per axis (> 0)
 ``gyro.bias_estimate``                                    —           true                   estimate a constant rate-sensor bias
 ``aerodynamics.ballistic_m2_kg``                          m²/kg       0.0034                 C_D S / m of the estimator's orbit
+``aerodynamics.drag_relative_sigma``                      —           0.25                   1-σ relative error of the drag
+                                                                                             acceleration (microacceleration σ)
                                                                                              (C_D = 2.2, S = 10 m², m ≈ 6.5 t:
                                                                                              Foton-M); ≥ 0, 0 = no drag
 ``aerodynamics.p_m3``                                     m³          [0, 0, 0]              initial guess of p = ½ C_D S c
@@ -333,6 +335,9 @@ class Aerodynamics(BaseModel):
     #: ballistic coefficient C_D S / m [m²/kg] of the estimator's orbit: C_D = 2.2, mean cross-section
     #: S = 10 m², m ≈ 6.5 t (the Foton-M value of the parameter files); 0 means no drag
     ballistic_m2_kg: Num = Field(0.0034, ge=0)
+    #: 1-σ relative error of the drag acceleration ½ c ρ_a |v| v (the density model's error at these heights,
+    #: 15–30 % for empirical models, and the guess of C_D S / m); it enters the microacceleration σ
+    drag_relative_sigma: Num = Field(0.25, ge=0)
     p_m3: Vec3 = _ZERO3  #: initial guess of p = ½ C_D S c [m³] (c: centre-of-pressure offset)
     estimate: Bool3 = _NONE3  #: which of p1, p2, p3 are estimated
 

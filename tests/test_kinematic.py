@@ -475,3 +475,17 @@ def test_telemetry_without_rate_data_is_refused(m2):
     tel, _, params = m2
     with pytest.raises(ValueError, match="no rate-sensor data"):
         lk.reconstruct(tel.drop_vars(["gyro", "time_gyro"]), params, sensors=M2_SENSORS, start=M2_START, duration_s=600.0)
+
+
+def test_rate_derivative_is_the_derivative_of_the_smooth_rate():
+    """ω̇ of the kinematic solution (for microaccelerations) against central differences of the smooth rate."""
+    from recon.estimation.kinematics import smooth_rate
+
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 4980.0, 12.0)
+    w = np.stack([1e-3 * np.sin(2 * np.pi * t / 3000.0), 2e-4 * np.cos(2 * np.pi * t / 1700.0), 5e-4 + 0 * t], axis=1)
+    fit = smooth_rate(t, w + rng.normal(0, 1e-6, w.shape), 0.0, 4980.0, mount=np.eye(3), max_order=40)
+    tt = np.linspace(100.0, 4800.0, 50)
+    h = 0.5
+    fd = (fit(tt + h) - fit(tt - h)) / (2 * h)
+    assert np.abs(fit.derivative(tt) - fd).max() < 1e-6 * np.abs(fd).max() + 1e-12

@@ -73,19 +73,34 @@ def test_ch1_lsq(tmp_path, short_telemetry):
         assert (tmp_path / "figures" / f"{name}.pdf").exists()
 
 
-def test_ch1_kalman(tmp_path, short_telemetry):
-    _run("ch1_kalman.ipynb", tmp_path, telemetry=short_telemetry, sensors="M1 M3 M4", duration_s=5400.0, tuning_span_s=5400.0)
+def test_ch1_kalman_microaccel_ch2_and_agreement(tmp_path, short_telemetry):
+    """The rest of `make reports` in one folder, in its order: the batch LSQ, the Kalman filters and
+    smoother, microaccelerations from the batch LSQ, the kinematic method, the agreement table."""
     import xarray as xr
 
+    _run("ch1_lsq.ipynb", tmp_path, telemetry=short_telemetry, sensors="M1 M3 M4", duration_s=5400.0, fig1_intervals=1)
+    _run("ch1_kalman.ipynb", tmp_path, telemetry=short_telemetry, sensors="M1 M3 M4", duration_s=5400.0, tuning_span_s=5400.0)
     for name in ("kf_f1", "kf_f2", "kf_f2_500", "rts"):
         with xr.open_dataset(tmp_path / f"{name}.nc") as ds:
             assert ds.attrs["method"] == name
             assert {"quaternion", "omega", "gamma", "delta", "beta", "mag_bias", "residual", "rejected", "attitude_sigma",
-                    "omega_sigma", "nis", "node_state", "node_state_sigma", "status"} <= set(ds.data_vars)
+                    "omega_sigma", "nis", "node_state", "node_state_sigma", "status", "omega_dot"} <= set(ds.data_vars)
             assert (ds.status.values == "ok").all() and int(ds.restart.sum()) == 0
     for name in ("ch1_fig2_kf_f1", "ch1_kf_f2_vs_f1", "ch1_fig3_rts"):
         assert (tmp_path / "figures" / f"{name}.pdf").exists()
     assert (tmp_path / "ch1_kalman_agreement_deg.csv").exists()
+    _run("microaccel.ipynb", tmp_path, telemetry=short_telemetry, duration_s=5400.0)
+    with xr.open_dataset(tmp_path / "microacceleration.nc") as ds:
+        assert ds.attrs["source_method"] == "lsq_dynamic" and ds.sizes["point"] == 4
+        assert {"microacceleration", "accel_gravity_gradient", "accel_rotation", "accel_aerodynamic", "microacceleration_sigma",
+                "point_location"} <= set(ds.data_vars)
+    _run("ch2_kinematic.ipynb", tmp_path, telemetry=short_telemetry, duration_s=5400.0, sensors="M1 M3 M4")
+    with xr.open_dataset(tmp_path / "lsq_kinematic.nc") as ds:
+        assert ds.attrs["method"] == "lsq_kinematic" and {"gyro_bias", "gyro_bias_sigma", "quaternion"} <= set(ds.data_vars)
+    _run("agreement.ipynb", tmp_path, telemetry=short_telemetry)
+    assert (tmp_path / "agreement.csv").exists() and (tmp_path / "figures" / "agreement.pdf").exists()
+    for name in ("microaccel_points", "microaccel_spectrum", "ch2_fig4_lsq_kinematic"):
+        assert (tmp_path / "figures" / f"{name}.pdf").exists()
 
 
 MINIMAL_M3 = """\

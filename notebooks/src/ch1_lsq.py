@@ -150,7 +150,8 @@ if truth is not None:
     sel = prod.time.values <= t_end1
     a1, w1 = validation.per_interval(prod, truth)
     print(f"Fig. 1 span ({n1} intervals): attitude error RMS {np.rad2deg(validation.rms(ang[sel])):.3f} deg, "
-          f"ω error RMS {validation.rms(dw[sel]):.2e} rad/s, worst joint RMS {np.rad2deg(np.nanmax(prod.overlap_rms_angle.values[1:n1])):.3f} deg")
+          f"ω error RMS {validation.rms(dw[sel]):.2e} rad/s, worst joint RMS "
+          + (f"{np.rad2deg(np.nanmax(prod.overlap_rms_angle.values[1:n1])):.3f} deg" if n1 > 1 else "— (one interval)"))
     print(f"whole run ({len(a1)} intervals): attitude error RMS per interval median {np.rad2deg(np.nanmedian(a1)):.3f}, "
           f"worst {np.rad2deg(np.nanmax(a1)):.3f} deg; ω median {np.nanmedian(w1):.2e}, worst {np.nanmax(w1):.2e} rad/s; "
           f"joints ≤ 0.2°: {np.mean(np.rad2deg(prod.overlap_rms_angle.values[1:]) <= 0.2):.0%}")

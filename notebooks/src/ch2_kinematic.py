@@ -29,19 +29,23 @@ from recon.paths import resolve
 lock = io.output_lock(out_dir)  # one run per out_dir at a time: held until the kernel exits
 plots.use_style()
 cfg, tel, _, _ = io.load_run(telemetry, params)
-if "gyro" not in tel:
-    raise SystemExit(f"{telemetry} has no rate-sensor data: the kinematic methods need them")
 if isinstance(sensors, str):
     sensors = sensors.replace(",", " ").split()
-chain = lsq_kinematic.reconstruct(tel, cfg, start=start, duration_s=duration_s, sensors=sensors,
-                                  pair_product=resolve(out_dir) / "magnetometer_pair.nc", progress=True)
-prod = chain.to_dataset()
-path = io.write_product(prod, resolve(out_dir), "lsq_kinematic", params=cfg, input_path=resolve(telemetry))
-print("sensors:", " ".join(chain.model.sensors.sensors), "—", chain.segment.sensor_selection)
-print(f"{len(chain.fits)} intervals → {path}; status:", dict(zip(*np.unique(prod.status.values, return_counts=True), strict=True)))
+prod = None
+if "gyro" not in tel:
+    print(f"{telemetry} has no rate-sensor data: the kinematic methods need them; nothing to do")
+else:
+    chain = lsq_kinematic.reconstruct(tel, cfg, start=start, duration_s=duration_s, sensors=sensors,
+                                      pair_product=resolve(out_dir) / "magnetometer_pair.nc", progress=True)
+    prod = chain.to_dataset()
+    path = io.write_product(prod, resolve(out_dir), "lsq_kinematic", params=cfg, input_path=resolve(telemetry))
+    print("sensors:", " ".join(chain.model.sensors.sensors), "—", chain.segment.sensor_selection)
+    print(f"{len(chain.fits)} intervals → {path}; status:", dict(zip(*np.unique(prod.status.values, return_counts=True), strict=True)))
 truth_path = resolve(telemetry).with_name("truth.nc")
 truth = xr.open_dataset(truth_path).load() if truth_path.exists() else None
 # %%
+if prod is None:
+    raise SystemExit  # papermill: stops here without an error when there is nothing to do
 table = pd.DataFrame({
     "start UTC": [str(t)[:19] for t in prod.interval_start.values],
     "status": prod.status.values,

@@ -204,6 +204,19 @@ class RateFit:
         """The smooth rate in body axes (n, 3) at t [rad/s] (M ω_sensor, bias not removed)."""
         return self.sensor_value(t) @ self.mount.T
 
+    def derivative(self, t):
+        """d/dt of the smooth body rate (n, 3) at t [rad/s²]: the angular acceleration ω̇ of the
+        kinematic solution (the bias is constant), from the derivative of the trigonometric basis."""
+        t = np.atleast_1d(np.asarray(t, float))
+        order = (self.coef.shape[0] - 1) // 2
+        a = np.zeros((len(t), 2 * order + 1))
+        if order:
+            k = 2.0 * np.pi * np.arange(1, order + 1) / self.period_s
+            arg = np.outer(t - self.t0, k)
+            a[:, 1::2] = -k * np.sin(arg)  # d/dt cos = −k sin
+            a[:, 2::2] = k * np.cos(arg)  # d/dt sin = k cos
+        return (a @ self.coef) @ self.mount.T
+
     def sensor_sigma(self, t):
         """Formal 1-σ (n, 3) of the smooth readings at t (aᵀ Cov a per axis)."""
         a = self._design(t)

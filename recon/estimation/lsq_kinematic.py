@@ -520,11 +520,13 @@ def product(chain: KinematicChain, *, step_s=10.0):
     q, w, sa, sw, _ = stitched_state(fits, bounds, t)  # σ with the rate-smoothing noise (KinematicFit.state_sigma)
     smooth = np.full((len(t), 3), np.nan)
     smooth_sigma = np.full((len(t), 3), np.nan)
+    wdot = np.full((len(t), 3), np.nan)
     for k, fit in enumerate(fits):
         m = own == k
         if m.any() and fit.ok:
             smooth[m] = fit.rate.sensor_value(t[m])
             smooth_sigma[m] = fit.rate.sensor_sigma(t[m])
+            wdot[m] = fit.rate.derivative(t[m])
     q[~inside], w[~inside], sa[~inside], sw[~inside] = np.nan, np.nan, np.nan, np.nan
     data = attitude_series(t, q, w, sa, sw, chain.orbit, label="stitched")
     data["omega_sigma"][2]["long_name"] = "formal 1-sigma: magnetometer fit and rate-data smoothing"
@@ -532,6 +534,9 @@ def product(chain: KinematicChain, *, step_s=10.0):
     data["interval_index"] = ("time", own.astype(np.int16), {"long_name": "interval whose solution the series uses, -1 = none"})
     data["gyro_smooth"] = (("time", "axis"), smooth, {"units": "rad s-1", "long_name": "trigonometric-polynomial smoothing "
                                                       "of the rate-sensor readings (sensor frame, bias included)"})
+    wdot[~inside] = np.nan
+    data["omega_dot"] = (("time", "axis"), wdot, {"units": "rad s-2", "long_name": "absolute angular acceleration in body axes: "
+                                                  "derivative of the smoothed rate"})
     data["gyro_smooth_sigma"] = (("time", "axis"), smooth_sigma,
                                  {"units": "rad s-1", "long_name": "formal 1-sigma of gyro_smooth"})
 

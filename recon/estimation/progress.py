@@ -16,15 +16,15 @@ class Progress:
         if progress is True:
             from tqdm.auto import tqdm
 
-            self._bar = tqdm(total=total, desc=desc, unit=unit, leave=True, dynamic_ncols=True)
+            # a notebook without widgets gets text lines: one every 10 s at most
+            self._bar = tqdm(total=total, desc=desc, unit=unit, leave=True, dynamic_ncols=True, mininterval=10.0)
 
     def update(self, done, total, failed=0, **info):
         if self._callback is not None:
             self._callback(done, total, failed=failed, **info)
         if self._bar is not None:
-            self._bar.n = min(done, self._bar.total)
             self._bar.set_postfix(failed=failed, refresh=False)
-            self._bar.refresh()
+            self._bar.update(min(done, self._bar.total) - self._bar.n)
 
     def close(self):
         if self._bar is not None:
