@@ -14,9 +14,22 @@ _J2000 = np.datetime64("2000-01-01T12:00:00", "ns")
 
 
 def as_datetime64(t) -> np.datetime64:
-    """UTC ``datetime64[ns]`` from a datetime64, ISO string or datetime; rejects time zones."""
-    if isinstance(t, str) and (t.endswith("Z") or "+" in t[10:]):
-        t = t.rstrip("Z").split("+")[0]
+    """UTC ``datetime64[ns]`` from a datetime64, an ISO 8601 string (``Z`` or a ``±hh:mm`` offset
+    converted to UTC) or a ``datetime`` (an aware one converted to UTC, a naive one taken as UTC)."""
+    import datetime as _dt
+
+    if isinstance(t, str):
+        s = t.strip()
+        try:
+            d = _dt.datetime.fromisoformat(s[:-1] + "+00:00" if s.endswith("Z") else s)
+        except ValueError:
+            d = None
+        if d is not None and d.tzinfo is not None:
+            t = d.astimezone(_dt.UTC).replace(tzinfo=None)
+        elif d is None:
+            raise ValueError(f"not a valid ISO 8601 UTC time: {t!r}")
+    elif isinstance(t, _dt.datetime) and t.tzinfo is not None:
+        t = t.astimezone(_dt.UTC).replace(tzinfo=None)
     out = np.datetime64(t, "ns")
     if np.isnat(out):
         raise ValueError(f"not a valid UTC time: {t!r}")

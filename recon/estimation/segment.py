@@ -170,7 +170,9 @@ def prepare(telemetry, params, *, start=None, duration_s=None, sensors=None, pai
     from ..params import load_params
 
     params = load_params(params)
-    tel = telemetry if hasattr(telemetry, "data_vars") else read_telemetry(telemetry, params)
+    from ..paths import resolve
+
+    tel = telemetry if hasattr(telemetry, "data_vars") else read_telemetry(resolve(telemetry), params)
     tel = check_plausibility(tel, params)  # unit mistakes are errors; non-physical samples rejected (NaN) and counted
     times = tel["time_mag"].values
     epoch = as_datetime64(times[0] if start is None else start)
