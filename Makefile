@@ -18,6 +18,10 @@ export JUPYTER_RUNTIME_DIR := $(CACHE)/jupyter/runtime
 export NUMBA_CACHE_DIR     := $(CACHE)/numba
 export JUPYTER_PLATFORM_DIRS := 1
 export PYDEVD_DISABLE_FILE_VALIDATION := 1
+# the estimators work with small matrices (≤ 30×30, many thousands of them): a threaded BLAS only
+# adds overhead (measured ~35× slower small QR on 2 busy cores); set them in the environment to override
+export OPENBLAS_NUM_THREADS ?= 1
+export OMP_NUM_THREADS ?= 1
 
 TELEMETRY ?= data/foton_m3/telemetry.nc
 PARAMS    ?= params/foton_m3.yaml

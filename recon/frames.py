@@ -88,8 +88,8 @@ def geodetic_from_greenwich(r_greenwich):
         n = WGS84_A / np.sqrt(1.0 - e2 * np.sin(lat) ** 2)
         lat = np.arctan2(z + e2 * n * np.sin(lat), p)
     # this form of the height stays regular at the poles
-    h = p * np.cos(lat) + z * np.sin(lat) - WGS84_A * np.sqrt(1.0 - e2 * np.sin(lat) ** 2)
-    return lat, lon, h
+    height_m = p * np.cos(lat) + z * np.sin(lat) - WGS84_A * np.sqrt(1.0 - e2 * np.sin(lat) ** 2)
+    return lat, lon, height_m
 
 
 def sun_direction_inertial(times):

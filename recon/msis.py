@@ -18,7 +18,7 @@ def density(r_greenwich_m, times, indices: dict | None = None) -> np.ndarray:
 
     r = np.atleast_2d(np.asarray(r_greenwich_m, float))
     t = np.broadcast_to(np.asarray(times, dtype="datetime64[ns]"), r.shape[:-1]).ravel()
-    lat, lon, h = geodetic_from_greenwich(r.reshape(-1, 3))
+    lat, lon, height_m = geodetic_from_greenwich(r.reshape(-1, 3))
     if indices is None:
         day = t - np.timedelta64(1, "D")
         f107 = spaceweather.daily_indices(day)[0]
@@ -29,7 +29,7 @@ def density(r_greenwich_m, times, indices: dict | None = None) -> np.ndarray:
         f107a = np.full(len(t), indices["f107a"])
         ap = np.full(len(t), indices["ap"])
     aps = np.repeat(ap[:, None], 7, axis=1)
-    out = pymsis.calculate(t, np.rad2deg(lon), np.rad2deg(lat), h / 1e3, f107, f107a, aps, version=2.1)
+    out = pymsis.calculate(t, np.rad2deg(lon), np.rad2deg(lat), height_m / 1e3, f107, f107a, aps, version=2.1)
     rho = np.asarray(out)[..., 0].reshape(np.shape(r)[:-1])
     return rho.reshape(np.shape(r_greenwich_m)[:-1]) if np.ndim(r_greenwich_m) > 1 else rho[0]
 
