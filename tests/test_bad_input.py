@@ -195,11 +195,8 @@ def test_a_one_minute_file_is_too_short_for_the_batch_lsq():
 
 
 def test_a_two_hour_gap_is_reported_interval_by_interval():
-    tel = io.read_telemetry("data/foton_m3/telemetry.nc", PARAMS)
-    t0 = np.datetime64("2007-09-18T00:00:00", "ns")
-    end = t0 + np.timedelta64(600 + 7200 + 100, "s")
-    margin = np.timedelta64(120, "s")
-    win = tel.sel(time_mag=slice(t0, end), time_gyro=slice(t0, end), time_orbit=slice(t0 - margin, end + margin))
+    win = simulate.simulate(PARAMS, duration_s=600 + 7200 + 100)[0]  # the telemetry as simulated, not the embedded file
+    t0 = win.time_mag.values[0]
     tm = win.time_mag.values
     gap = (tm > t0 + np.timedelta64(600, "s")) & (tm < t0 + np.timedelta64(600 + 7200, "s"))
     gappy = win.isel(time_mag=np.flatnonzero(~gap))
@@ -214,14 +211,14 @@ def test_a_two_hour_gap_is_reported_interval_by_interval():
 
 
 # ------------------------------------------------------------------------------ damaged files
-def test_damaged_netcdf_is_a_telemetry_error_naming_the_file(tmp_path):
-    real = open("data/foton_m3/telemetry.nc", "rb").read()
+def test_damaged_netcdf_is_a_telemetry_error_naming_the_file(tmp_path, short_file):
+    real = open(short_file, "rb").read()
     junk = tmp_path / "random.nc"
     junk.write_bytes(np.random.default_rng(0).bytes(5000))
     truncated = tmp_path / "truncated.nc"
     truncated.write_bytes(real[: len(real) // 2])
     damaged = bytearray(real)  # a hole in the compressed data chunks: HDF5 fails while loading, not opening
-    a, b = len(real) // 2, len(real) // 2 + len(real) // 100
+    a, b = 4 * len(real) // 10, 6 * len(real) // 10
     damaged[a:b] = bytes(b - a)
     holed = tmp_path / "holed.nc"
     holed.write_bytes(bytes(damaged))
