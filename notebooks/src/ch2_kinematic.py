@@ -115,3 +115,71 @@ if dyn_path.exists():
         print("no session inside the span of lsq_dynamic.nc")
 else:
     print(f"{dyn_path} not found: run ch1_lsq first for the comparison")
+# %% [markdown]
+# ## Kinematic Kalman filter and RTS smoother (`kf_kinematic`, the dissertation's result 3)
+# The same data, sequentially (METHODS.md, Chapter 2): the rate readings, nodes on their 12-s
+# grid, drive the second-order quaternion scheme between nodes (the rate less its bias, less ω_E;
+# cubic interpolation between the samples, 4 substeps); the magnetometer samples of each step
+# update the attitude, the rate-sensor bias and the magnetometer biases by the information-form
+# f1 update, with first-order quaternion interpolation to the sample times; the nonlinear RTS
+# smoother runs back over each session. Each rate session starts from its own batch kinematic
+# solution (no prior knowledge; covariance inflated ×100): across a gap between sessions there is
+# no rate to propagate with, so the filter restarts there (`restart`) and is smoothed piecewise.
+# %%
+from recon.estimation import kf_kinematic
+
+run = kf_kinematic.run_smoother(kf_kinematic.run_kinematic_filter(chain.segment, progress=True))
+kf = run.to_dataset()  # the smoother's series, the forward filter's as filter_*
+kf_path = io.write_product(kf, resolve(out_dir), "kf_kinematic", params=cfg, input_path=resolve(telemetry))
+print(f"{len(run.steps)} filter steps over {len(run.sessions)} rate sessions, {run.n_restarts} restarts, "
+      f"NIS/dof {run.nis_per_dof():.3f}, {int(kf.n_rejected.sum())} magnetometer samples rejected → {kf_path}")
+for m in run.messages:
+    if "skipped" in m or "diverged" in m:
+        print(m)
+kf_filter = kf.assign(quaternion=kf.filter_quaternion, omega=kf.filter_omega)
+if truth is not None:
+    b_true = None
+    if cfg.simulation is not None and cfg.simulation.gyro is not None and cfg.simulation.gyro.bias_rad_s is not None:
+        b_true = np.asarray(cfg.simulation.gyro.bias_rad_s)
+    errs = {name: validation.errors(ds, truth) for name, ds in (("filter", kf_filter), ("smoother", kf))}
+    rows = []
+    for s in np.unique(kf.session_index.values):
+        nodes = np.flatnonzero(kf.session_index.values == s)
+        m = np.isin(kf.step_index.values, nodes - 1) & (kf.step_index.values >= 0)
+        row = {"session start UTC": str(kf.node_time.values[nodes[0]])[:19], "nodes": len(nodes)}
+        for name, (ang, dw) in errs.items():
+            row[f"{name} att RMS [deg]"] = np.rad2deg(validation.rms(ang[m])).round(3)
+            row[f"{name} att max [deg]"] = np.rad2deg(np.nanmax(ang[m])).round(3)
+            row[f"{name} ω RMS [rad/s]"] = f"{validation.rms(dw[m]):.1e}"
+        if b_true is not None:
+            last = nodes[-1]  # the filter's bias at the end of the session (= the smoother's there)
+            z = (kf.filter_gyro_bias.values[last] - b_true) / kf.filter_gyro_bias_sigma.values[last]
+            row["bias err / σ"] = " ".join(f"{v:.1f}" for v in z)
+        row["NIS/dof"] = round(float(np.nansum(kf.nis.values[nodes]) / max(kf.nis_dof.values[nodes].sum(), 1)), 3)
+        rows.append(row)
+    print(pd.DataFrame(rows).to_string(index=False))
+    for name, (ang, dw) in errs.items():
+        print(f"{name}: attitude error RMS {np.rad2deg(validation.rms(ang)):.3f}° (max {np.rad2deg(np.nanmax(ang)):.3f}°), "
+              f"ω error RMS {validation.rms(dw):.1e} rad/s")
+# %% [markdown]
+# ## Fig. 5 — kinematic filter and smoother on the session of Fig. 4: the raw rate data | γ, δ, β | residuals
+# %%
+sel = (kf.time.values >= t_a) & (kf.time.values <= t_b)
+h = (kf.time.values[sel] - t_a) / np.timedelta64(1, "m")
+fig, ax = plt.subplots(3, 1, figsize=(plots.PAGE_IN, 6.0), sharex=True)
+for i in range(3):
+    ax[0].plot(hg, np.rad2deg(tel.gyro.values[gsel, i]), f"C{i}.", ms=1.5, label=f"rate {'xyz'[i]} (sensor, raw)")
+ax[0].set(ylabel="rate [deg/s]")
+for i, (name, lab) in enumerate((("gamma", "γ"), ("delta", "δ"), ("beta", "β"))):
+    ax[1].plot(h, plots.break_wraps(np.rad2deg(kf[name].values[sel])), f"C{i}-", label=f"{lab} smoother")
+    ax[1].plot(h, plots.break_wraps(np.rad2deg(kf[f"filter_{name}"].values[sel])), f"C{i}--", lw=0.5, label=f"{lab} filter")
+ax[1].set(ylabel="angle [deg]", ylim=(-180, 180))
+res_kf = kf.residual.sel(time_mag=slice(t_a, t_b), sensor=kf.sensor_used.values)
+hr_kf = (res_kf.time_mag.values - t_a) / np.timedelta64(1, "m")
+for i, c in enumerate("xyz"):
+    ax[2].plot(hr_kf, res_kf.values[:, 0, i], lw=0.4, label=f"{res_kf.sensor.values[0]} {c}")
+ax[2].set(ylabel="residual [nT]", xlabel=f"minutes from {str(t_a)[:19]} UTC", ylim=(-1500, 1500))
+for a in ax:
+    a.legend(ncol=3, fontsize=6, loc="upper right")
+ax[0].set_title(f"{cfg.satellite}: kinematic Kalman filter (dashed) and RTS smoother, NIS/dof {run.nis_per_dof():.2f}")
+plots.save(fig, out_dir, "ch2_fig5_kf_kinematic")
