@@ -67,11 +67,13 @@ if truth is not None:
 
 
 def accel_rms(a, b):
-    """RMS over times and points of |Δb| on the times of a inside b."""
-    common = np.intersect1d(a.time.values, b.time.values)
-    if not len(common):
+    """RMS over times and points of |Δb|, b interpolated linearly onto the times of a (the
+    products' grids need not share their phase), on their common span."""
+    lo, hi = max(a.time.values[0], b.time.values[0]), min(a.time.values[-1], b.time.values[-1])
+    if not hi > lo:
         return np.nan
-    d = a.sel(time=common).values - b.sel(time=common).values
+    a = a.sel(time=slice(lo, hi))
+    d = a.values - b.interp(time=a.time.values).values
     return validation.rms(np.linalg.norm(d, axis=-1).ravel())
 
 
