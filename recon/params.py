@@ -110,7 +110,14 @@ The Kalman-filter values are starting values, to be tuned on the simulated fligh
 ([0, 0, 0]), ``truth_atmosphere`` (nrlmsis2.1, the only truth model), ``msis_indices`` (null:
 historical; or {f107, f107a, ap}), ``mag_step_s`` [s] ([5, 10]: uniform sample step range),
 ``quantum_nT`` [nT] (16), ``spike_fraction`` (5e-4), ``dropout_fraction`` (3e-3), ``gaps``
-({per_day: 3.0, length_s: [300, 1800]}), ``gyro`` (see :class:`SimGyro`; continuous, 12 s).
+({per_day: 3.0, length_s: [300, 1800]}), ``gyro`` (see :class:`SimGyro`; continuous, 12 s),
+``control`` (null: a free flight; a mapping: an attitude-controlled flight, integrated by
+:mod:`recon.simulate_control`, see :class:`SimControl`: ``roll_rate_deg_s`` [°/s] (0.1),
+``roll_phase_deg`` [°] (0), ``bandwidth_rad_s`` [rad/s] (0.02), ``damping`` (0.9),
+``max_torque_Nm`` [N m per wheel axis] (0.05), ``max_slew_rate_deg_s`` [°/s] (0.2),
+``dump_gain_s_inv`` [1/s] (1e-3, 0 = no momentum dumping), ``max_dipole_Am2`` [A m² per axis]
+(400), ``initial_wheel_momentum_Nms`` [N m s, body axes] ([0, 0, 0]), ``slews`` (list of
+{at_s [s], sun_offset_deg [°]}; [])).
 """
 
 from __future__ import annotations
@@ -133,7 +140,8 @@ from .paths import resolve
 
 __all__ = ["ParameterError", "ParameterFileNotFoundError", "SatelliteParams", "load_params", "Magnetometer", "Gyro",
            "Aerodynamics", "Gyrostatic", "Dipole", "ConstantTorque", "Atmosphere", "LsqSettings", "MagnetometerPairSettings",
-           "ProcessNoise", "KalmanSettings", "KinematicSettings", "Methods", "Simulation", "SimSensor", "SimGyro", "SimGaps"]
+           "ProcessNoise", "KalmanSettings", "KinematicSettings", "Methods", "Simulation", "SimSensor", "SimGyro", "SimGaps",
+           "SimControl", "SimSlew"]
 
 _CONFIG = ConfigDict(extra="forbid", frozen=True)
 ORTHOGONALITY_TOL = 1e-6  # max |MᵀM − I| of a mounting matrix
@@ -523,6 +531,41 @@ class SimSensor(BaseModel):
     disturbance_period_s: Num = Field(14400.0, gt=0)  #: mean duration of an on/off state [s]
 
 
+class SimSlew(BaseModel):
+    """One re-pointing command of a controlled flight (``simulation.control.slews[i]``)."""
+
+    model_config = _CONFIG
+    at_s: Num = Field(ge=0)  #: time of the command [s from the start]
+    sun_offset_deg: Num = Field(ge=0, le=180)  #: commanded angle of x1 from the Sun from then on [°]
+
+
+class SimControl(BaseModel):
+    """Attitude control of a simulated flight (``simulation.control``; read only by
+    :mod:`recon.simulate_control`, which documents the law). Reaction wheels keep x1 on the Sun
+    (or ``sun_offset_deg`` from it after a slew command) rolling about x1; magnetorquers dump
+    the wheel momentum."""
+
+    model_config = _CONFIG
+    roll_rate_deg_s: Num = 0.1  #: commanded roll rate about x1 [°/s]
+    roll_phase_deg: Num = 0.0  #: roll angle of the target frame at the start [°]
+    bandwidth_rad_s: Num = Field(0.02, gt=0)  #: natural frequency ω_n of the PD loop [rad/s]
+    damping: Num = Field(0.9, gt=0)  #: damping ratio ζ of the PD loop
+    max_torque_Nm: Num = Field(0.05, gt=0)  #: wheel torque limit per body axis [N m]
+    max_slew_rate_deg_s: Num = Field(0.2, gt=0)  #: limit of the commanded slew rate [°/s]
+    dump_gain_s_inv: Num = Field(1e-3, ge=0)  #: magnetic momentum-dumping gain [1/s]; 0 = no dumping
+    max_dipole_Am2: Num = Field(400.0, gt=0)  #: magnetorquer dipole limit per body axis [A m²]
+    initial_wheel_momentum_Nms: Vec3 = _ZERO3  #: wheel momentum at the start [N m s, body axes]
+    slews: tuple[SimSlew, ...] = ()  #: re-pointing commands, in time order
+
+    @field_validator("slews")
+    @classmethod
+    def _in_order(cls, v):
+        times = [s.at_s for s in v]
+        if any(b <= a for a, b in zip(times[:-1], times[1:], strict=False)):
+            raise ValueError(f"the slew times must increase, got {_show(times)}")
+        return v
+
+
 def _tle_checksum(line):
     return sum(int(c) if c.isdigit() else (c == "-") for c in line[:68]) % 10
 
@@ -589,6 +632,7 @@ class Simulation(BaseModel):
     gaps: SimGaps = SimGaps()  #: telemetry gaps
     gyro: SimGyro = SimGyro()  #: rate sensor
     sensors: dict[str, SimSensor]  #: truth of each magnetometer, one entry per id of ``magnetometers``
+    control: SimControl | None = None  #: attitude control (None: a free flight)
 
     @field_validator("msis_indices")
     @classmethod

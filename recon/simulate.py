@@ -36,9 +36,11 @@ from .io import compression, write_atomic
 from .params import ParameterError, SatelliteParams, SimGaps, Simulation, load_params
 from .paths import resolve
 
-__all__ = ["FLIGHTS", "TRUTH_STEP_S", "ORBIT_STEP_S", "Truth", "truth_environment", "simulate", "write_flight", "main"]
+__all__ = ["FLIGHTS", "TRUTH_STEP_S", "ORBIT_STEP_S", "Truth", "truth_environment", "simulate", "measurements",
+           "write_flight", "main"]
 
-FLIGHTS = {"foton_m3": "params/foton_m3.yaml", "foton_m2": "params/foton_m2.yaml", "foton_12": "params/foton_12.yaml"}
+FLIGHTS = {"foton_m3": "params/foton_m3.yaml", "foton_m2": "params/foton_m2.yaml", "foton_12": "params/foton_12.yaml",
+           "controlled": "params/controlled.yaml"}  # controlled: attitude control, truth by recon.simulate_control
 TRUTH_STEP_S = 5.0
 ORBIT_STEP_S = 30.0
 
@@ -138,11 +140,29 @@ def simulate(params, duration_s=None, seed=None, *, noiseless=False):
     # --- truth rotation
     body = dynamics.RigidBody(sim.inertia_kgm2)
     theta = np.concatenate([sim.p_m3, sim.k_kgm2_s, sim.m_Am2, sim.torque_Nm])
-    q0 = quat.normalize(np.asarray(sim.initial_quaternion, float))
-    w0 = np.deg2rad(np.asarray(sim.initial_omega_deg_s, float))
-    att = integrate_attitude(body, env, 0.0, q0, w0, theta, duration_s + 60.0, sensitivities=False, epoch=epoch)
-    truth = Truth(epoch, truth_orbit, att, theta, env, body)
+    if sim.control is not None:  # attitude control: the independent integrator of recon.simulate_control
+        from .simulate_control import integrate_controlled, truth_variables
 
+        att = integrate_controlled(sim, epoch, env, duration_s + 60.0)
+    else:
+        q0 = quat.normalize(np.asarray(sim.initial_quaternion, float))
+        w0 = np.deg2rad(np.asarray(sim.initial_omega_deg_s, float))
+        att = integrate_attitude(body, env, 0.0, q0, w0, theta, duration_s + 60.0, sensitivities=False, epoch=epoch)
+    truth = Truth(epoch, truth_orbit, att, theta, env, body)
+    tel, truth_ds = measurements(params, truth, duration_s, rng, seed, noiseless=noiseless)
+    if sim.control is not None:
+        truth_ds = truth_ds.assign(truth_variables(att, np.arange(0.0, duration_s + 1e-9, TRUTH_STEP_S)))
+    return tel, truth_ds, truth
+
+
+def measurements(params: SatelliteParams, truth: Truth, duration_s, rng, seed, *, noiseless=False):
+    """The sampled truth and the telemetry of a flight over [0, duration_s] from its truth in
+    memory: ``truth.attitude`` is any object with ``state(t) -> (q body → Greenwich, ω body)``
+    over the span (:func:`recon.integrate.integrate_attitude`'s solution or
+    :class:`recon.simulate_control.ControlledAttitude`); ``rng`` the generator of the noise,
+    used here only. Returns (telemetry, truth dataset) as :func:`simulate`."""
+    sim = params.simulation
+    epoch, truth_orbit, att, theta = truth.epoch, truth.orbit, truth.attitude, truth.theta
     t_truth = np.arange(0.0, duration_s + 1e-9, TRUTH_STEP_S)
     q_t, w_t = att.state(t_truth)
     q_t = quat.make_continuous(quat.normalize(q_t))
@@ -224,7 +244,7 @@ def simulate(params, duration_s=None, seed=None, *, noiseless=False):
         attrs={"satellite": params.satellite, "source": "simulated", "tle_line1": sim.tle[0], "tle_line2": sim.tle[1],
                "tle_note": "synthetic TLE built from the published elements at the flight start",
                "seed": seed, "history": f"recon.simulate from {params.path.name if params.path else '<dict>'}, seed {seed}"})
-    return tel, truth_ds, truth
+    return tel, truth_ds
 
 
 def write_flight(params: str | Path | SatelliteParams, out_dir, duration_s=None, seed=None):

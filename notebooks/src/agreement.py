@@ -18,8 +18,7 @@ import xarray as xr
 
 from recon import io, microaccel, msis, plots, validation
 from recon.epochs import seconds_since
-from recon.estimation.segment import telemetry_orbit
-from recon.orbit import gost_density_function
+from recon.estimation.segment import density_function, telemetry_orbit
 from recon.paths import resolve
 
 lock = io.output_lock(out_dir)  # one run per out_dir at a time: held until the kernel exits
@@ -49,12 +48,12 @@ truth = xr.open_dataset(truth_path).load() if truth_path.exists() else None
 # %%
 epoch = products[next(iter(products))].time.values[0]
 orbit = telemetry_orbit(tel, epoch)
-gost = gost_density_function(epoch, (-60.0, float(seconds_since(hi, epoch)) + 60.0), cfg.atmosphere.indices)
+density = density_function(cfg, epoch, (-60.0, float(seconds_since(hi, epoch)) + 60.0))  # the estimator's atmosphere
 names, pts = microaccel.points_from_params(cfg) if cfg.experiments else (["1 m on x1"], np.array([[1.0, 0.0, 0.0]]))
 accel = {}
 for m, ds in products.items():
     if "omega_dot" in ds:
-        accel[m] = microaccel.from_product(ds, cfg, orbit, gost, points=(names, pts))
+        accel[m] = microaccel.from_product(ds, cfg, orbit, density, points=(names, pts))
 if truth is not None:
     tt = products[next(iter(products))].time.values
     qt, wt = validation.truth_at(truth, tt)

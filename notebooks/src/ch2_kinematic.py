@@ -8,7 +8,8 @@
 # the magnetometer biases eliminated (METHODS.md, Chapter 2). Reproduces Fig. 4 (angles | the rate
 # data with their smooth fit | residuals) and compares the kinematic with the dynamic
 # reconstruction (`lsq_dynamic.nc` in `out_dir`) on the same sessions.
-# The kinematic Kalman filter (`kf_kinematic`) is not implemented yet.
+# Then the kinematic Kalman filter and RTS smoother (`kf_kinematic`) on the same segment, and
+# Fig. 5 (filter and smoother on the session of Fig. 4).
 # %% tags=["parameters"]
 telemetry = "data/foton_m3/telemetry.nc"
 params = "params/foton_m3.yaml"

@@ -19,8 +19,7 @@ import xarray as xr
 
 from recon import io, microaccel, msis, plots, validation
 from recon.epochs import seconds_since
-from recon.estimation.segment import telemetry_orbit
-from recon.orbit import gost_density_function
+from recon.estimation.segment import density_function, telemetry_orbit
 from recon.paths import resolve
 
 lock = io.output_lock(out_dir)  # one run per out_dir at a time: held until the kernel exits
@@ -35,14 +34,7 @@ src = src.isel(time=np.flatnonzero(sel))
 epoch = src.time.values[0]
 orbit = telemetry_orbit(tel, epoch)
 t_span = (-60.0, float(seconds_since(src.time.values[-1], epoch)) + 60.0)
-if cfg.atmosphere.is_gost:
-    gost = gost_density_function(epoch, t_span, cfg.atmosphere.indices)
-
-    def density(r, times):
-        return gost(r, times)
-else:
-    def density(r, times):
-        return msis.density(r, times, cfg.atmosphere.indices)
+density = density_function(cfg, epoch, t_span)  # the estimator's atmosphere (atmosphere.model)
 names, pts = microaccel.points_from_params(cfg)
 ma = microaccel.from_product(src, cfg, orbit, density, points=(names, pts))
 path = io.write_product(ma, resolve(out_dir), "microacceleration", params=cfg, input_path=resolve(telemetry))

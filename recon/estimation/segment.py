@@ -16,7 +16,7 @@ import numpy as np
 
 from .sensors import Measurements, RateMeasurements, RateSensor, SensorModel
 
-__all__ = ["Segment", "prepare", "select_sensors", "telemetry_orbit", "environment_factory"]
+__all__ = ["Segment", "prepare", "select_sensors", "telemetry_orbit", "density_function", "environment_factory"]
 
 
 @dataclass
@@ -61,15 +61,12 @@ def telemetry_orbit(tel, epoch):
     raise ValueError("the telemetry carries neither position/velocity nor TLE attributes: no orbit")
 
 
-def environment_factory(params, orbit, epoch, t_span):
-    """f(t0, t1) → Environment with the estimator's atmosphere and IGRF on [t0, t1].
-
-    ``atmosphere.model`` in the parameter file: GOST R 25645.166-2004 (the dissertation's model,
-    the default) or NRLMSIS 2.1. On our simulated flights NRLMSIS *is* the truth atmosphere, so
-    every accuracy figure we quote uses GOST; the option is for real data. ``atmosphere.indices``
-    overrides the historical indices: {f107, f81, kp} for GOST, {f107, f107a, ap} for NRLMSIS.
-    """
-    from ..environment import Environment
+def density_function(params, epoch, t_span):
+    """ρ(r_greenwich_m, times) [kg/m³] of the estimator's atmosphere (``atmosphere.model``):
+    GOST R 25645.166-2004 (the dissertation's model, the default) or NRLMSIS 2.1. On our simulated
+    flights NRLMSIS *is* the truth atmosphere, so every accuracy figure we quote uses GOST; the
+    option is for real data. ``atmosphere.indices`` overrides the historical indices: {f107, f81,
+    kp} for GOST, {f107, f107a, ap} for NRLMSIS."""
     from ..orbit import gost_density_function
     from ..params import load_params
 
@@ -77,14 +74,22 @@ def environment_factory(params, orbit, epoch, t_span):
     indices = atm.indices
     name = str(atm.model).lower()
     if name.startswith("gost"):
-        rho = gost_density_function(epoch, t_span, indices)
-    elif "msis" in name:
+        return gost_density_function(epoch, t_span, indices)
+    if "msis" in name:
         from .. import msis
 
         def rho(r, times):
             return msis.density(r, times, indices)
-    else:
-        raise ValueError(f"atmosphere.model {atm.model!r}: use 'GOST R 25645.166-2004' or 'NRLMSIS 2.1'")
+
+        return rho
+    raise ValueError(f"atmosphere.model {atm.model!r}: use 'GOST R 25645.166-2004' or 'NRLMSIS 2.1'")
+
+
+def environment_factory(params, orbit, epoch, t_span):
+    """f(t0, t1) → Environment with the estimator's atmosphere (:func:`density_function`) and IGRF on [t0, t1]."""
+    from ..environment import Environment
+
+    rho = density_function(params, epoch, t_span)
 
     def make(t0, t1):
         return Environment.from_orbit(orbit, t0, t1, density=rho, field=True, step_s=20.0, margin_s=60.0)
