@@ -353,4 +353,6 @@ def test_simulate_default_folder_is_data(tmp_path, fake_write_flight, monkeypatc
     with pytest.raises(SystemExit):
         simulate.main(["foton_12"])  # now present: refused
     simulate.main(["--all", "--missing-only"])
-    assert [c[1].name for c in fake_write_flight] == ["foton_12", "foton_m2", "foton_m3"]
+    # the two already written, then every other flight that is missing, in the order of FLIGHTS
+    assert [c[1].name for c in fake_write_flight] == ["foton_12", "foton_m2"] + [
+        f for f in simulate.FLIGHTS if f not in ("foton_12", "foton_m2")]

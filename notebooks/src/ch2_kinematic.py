@@ -24,7 +24,7 @@ import pandas as pd
 import xarray as xr
 
 from recon import io, plots, validation
-from recon.estimation import lsq_kinematic
+from recon.estimation import kf_kinematic, lsq_kinematic
 from recon.paths import resolve
 
 lock = io.output_lock(out_dir)  # one run per out_dir at a time: held until the kernel exits
@@ -127,7 +127,6 @@ else:
 # solution (no prior knowledge; covariance inflated ×100): across a gap between sessions there is
 # no rate to propagate with, so the filter restarts there (`restart`) and is smoothed piecewise.
 # %%
-from recon.estimation import kf_kinematic
 
 run = kf_kinematic.run_smoother(kf_kinematic.run_kinematic_filter(chain.segment, progress=True))
 kf = run.to_dataset()  # the smoother's series, the forward filter's as filter_*
