@@ -24,3 +24,18 @@ def foton_orbit(foton_tle):
     from recon.orbit import TLEOrbit
 
     return TLEOrbit(*foton_tle, EPOCH)
+
+
+def need_flight(folder):
+    """Skip the test unless ``folder`` holds readable telemetry.nc and truth.nc (``make data``)."""
+    import xarray as xr
+
+    def readable(path):
+        try:
+            with xr.open_dataset(path):
+                return True
+        except (OSError, ValueError):
+            return False
+
+    if not (readable(folder / "telemetry.nc") and readable(folder / "truth.nc")):
+        pytest.skip(f"{folder} holds no readable telemetry.nc/truth.nc (make data)")

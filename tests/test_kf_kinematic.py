@@ -6,7 +6,6 @@ Foton M-2 (first rate session, and the same session cut in two by a rate gap) an
 within 3 σ, NIS per degree of freedom near 1."""
 
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +16,7 @@ from recon import quaternion as quat
 from recon.estimation import RateMeasurements, RateSensor, SensorModel, prepare
 from recon.estimation import kf_kinematic as kk
 from recon.paths import resolve
+from tests.conftest import need_flight
 
 M2 = resolve("data/foton_m2")
 M3 = resolve("data/foton_m3")
@@ -174,17 +174,8 @@ def test_process_noise():
 
 # ------------------------------------------------------------------------------ embedded flights
 
-def _readable(path: Path) -> bool:
-    try:
-        with xr.open_dataset(path):
-            return True
-    except (OSError, ValueError):
-        return False
-
-
 def _need(folder):
-    if not (_readable(folder / "telemetry.nc") and _readable(folder / "truth.nc")):
-        pytest.skip(f"{folder} holds no readable telemetry.nc/truth.nc (make data)")
+    need_flight(folder)
 
 
 def _filtered(ds):

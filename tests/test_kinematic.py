@@ -4,7 +4,6 @@ the Jacobian against finite differences, a synthetic session whose truth is kine
 embedded Foton M-2 (first rate session) and Foton M-3 (6200 s of continuous rate), bad input."""
 
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,6 +21,7 @@ from recon.estimation.engine import IntervalFit
 from recon.io import TelemetryError, read_telemetry, validate_telemetry
 from recon.params import LsqSettings, SatelliteParams
 from recon.paths import resolve
+from tests.conftest import need_flight
 
 M2 = resolve("data/foton_m2")
 M3 = resolve("data/foton_m3")
@@ -338,17 +338,8 @@ def test_bias_held_when_not_estimated(scenario):
 
 # ------------------------------------------------------------------------------ embedded flights
 
-def _readable(path: Path) -> bool:
-    try:
-        with xr.open_dataset(path):
-            return True
-    except (OSError, ValueError):
-        return False
-
-
 def _need(folder):
-    if not (_readable(folder / "telemetry.nc") and _readable(folder / "truth.nc")):
-        pytest.skip(f"{folder} holds no readable telemetry.nc/truth.nc (make data)")
+    need_flight(folder)
 
 
 @pytest.fixture(scope="module")

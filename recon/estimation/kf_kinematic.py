@@ -117,7 +117,7 @@ from . import information as inf
 from .chain import interval_bounds
 from .kalman import GN_OPTIONS, Estimate0, FilterStep, _restart_update, _step_data, chart_change
 from .kalman import run_smoother as _run_smoother_piecewise
-from .kinematics import earth_factor, propagate, stuck_runs
+from .kinematics import earth_factor, propagate, screen_rate_samples
 from .lsq_kinematic import GRID_SUBSTEPS, MIN_RATE_SAMPLES, KinematicModel, _check_rate_units, fit_session, rate_sessions
 from .products import attitude_series, sample_residuals, sensor_mountings
 from .progress import Progress
@@ -504,13 +504,7 @@ def _diverged(window, kset) -> bool:
 def _sessions(seg, interpolation):
     """Usable rate samples (finite, no stuck axis) grouped into sessions; flags per sample and messages."""
     t_g, y_g = seg.gyro.t_s, seg.gyro.omega_sensor_rad_s
-    flag = np.full(y_g.shape, 3, np.int8)
-    stuck_any, runs = stuck_runs(t_g, y_g)
-    messages = [f"rate-sensor axis {'xyz'[a]} stuck at {v:.6g} rad/s over {e - s + 1} samples (t = {t_g[s]:.0f}–{t_g[e]:.0f} s): "
-                f"excluded, the session is split there" for a, s, e, v in runs]
-    for a, s, e, _ in runs:
-        flag[s:e + 1, a] = 2
-    good = np.all(np.isfinite(y_g), axis=1) & ~stuck_any
+    good, flag, _, messages = screen_rate_samples(t_g, y_g, "excluded, the session is split there")
     ranges, step = rate_sessions(t_g, good)
     out = []
     for i0, i1 in ranges:

@@ -81,7 +81,7 @@ from .. import quaternion as quat
 from ..constants import OMEGA_EARTH_VECTOR
 from .status import Status
 
-__all__ = ["RateFit", "smooth_rate", "stuck_runs", "trig_design", "select_order", "QuaternionPath", "propagate",
+__all__ = ["screen_rate_samples", "RateFit", "smooth_rate", "stuck_runs", "trig_design", "select_order", "QuaternionPath", "propagate",
            "earth_factor", "uniform_nodes", "PERIOD_FACTOR"]
 
 PERIOD_FACTOR = 1.1  # T / (t1 − t0) of the trigonometric basis
@@ -138,6 +138,21 @@ def stuck_runs(t, y, min_run=10, tol=0.0):
                 mask[s:e + 1] = True
                 runs.append((a, int(s), int(e), float(y[s, a])))
     return mask, runs
+
+
+def screen_rate_samples(t_s, readings, consequence="excluded"):
+    """The usable rate-sensor samples: finite, outside stuck-axis runs (:func:`stuck_runs`).
+
+    Returns (good (n,) bool, flag (n, 3) int8 — 3 usable, 2 in a stuck run —, the stuck runs
+    (axis, first, last, value) and a message naming each and ``consequence``, what the caller does
+    with it)."""
+    flag = np.full(readings.shape, 3, np.int8)
+    stuck_any, runs = stuck_runs(t_s, readings)
+    messages = [f"rate-sensor axis {'xyz'[a]} stuck at {v:.6g} rad/s over {e - s + 1} samples (t = {t_s[s]:.0f}–{t_s[e]:.0f} s): "
+                f"{consequence}" for a, s, e, v in runs]
+    for a, s, e, _ in runs:
+        flag[s:e + 1, a] = 2
+    return np.all(np.isfinite(readings), axis=1) & ~stuck_any, flag, runs, messages
 
 
 @dataclass

@@ -59,7 +59,16 @@ from .. import quaternion as quat
 from .chain import Chain, interval_bounds, owners, stitched_state
 from .engine import Evaluation, IntervalFit, fit_with_rejection
 from .first_stage import attitude_independent_bias, wahba_rotation
-from .kinematics import PERIOD_FACTOR, RateFit, earth_factor, propagate, smooth_rate, stuck_runs, trig_design, uniform_nodes
+from .kinematics import (
+    PERIOD_FACTOR,
+    RateFit,
+    earth_factor,
+    propagate,
+    screen_rate_samples,
+    smooth_rate,
+    trig_design,
+    uniform_nodes,
+)
 from .products import attitude_series, interval_series, interval_tables, sample_residuals
 from .progress import Progress
 from .sensors import Measurements, RateMeasurements, RateSensor, SensorModel, centred_residuals, field_in_sensors
@@ -449,13 +458,7 @@ def reconstruct(telemetry, params=None, *, start=None, duration_s=None, sensors=
                                        consider_rate_noise=consider_rate_noise)
     gyro: RateMeasurements = seg.gyro
     t_g, y_g = gyro.t_s, gyro.omega_sensor_rad_s
-    flag = np.full(y_g.shape, 3, np.int8)
-    stuck_any, runs = stuck_runs(t_g, y_g)
-    messages = [f"rate-sensor axis {'xyz'[a]} stuck at {v:.6g} rad/s over {e - s + 1} samples (t = {t_g[s]:.0f}–{t_g[e]:.0f} s): "
-                f"excluded as a bad sample run" for a, s, e, v in runs]
-    for a, s, e, _ in runs:
-        flag[s:e + 1, a] = 2
-    good = np.all(np.isfinite(y_g), axis=1) & ~stuck_any
+    good, flag, runs, messages = screen_rate_samples(t_g, y_g, "excluded as a bad sample run")
     sessions, step = rate_sessions(t_g, good)
     bounds = []
     for i0, i1 in sessions:
