@@ -81,8 +81,8 @@ from .. import quaternion as quat
 from ..constants import OMEGA_EARTH_VECTOR
 from .status import Status
 
-__all__ = ["screen_rate_samples", "RateFit", "smooth_rate", "stuck_runs", "trig_design", "select_order", "QuaternionPath", "propagate",
-           "earth_factor", "uniform_nodes", "PERIOD_FACTOR"]
+__all__ = ["screen_rate_samples", "RateFit", "smooth_rate", "stuck_runs", "trig_design", "select_order", "QuaternionPath",
+           "propagate", "earth_factor", "uniform_nodes", "PERIOD_FACTOR"]
 
 PERIOD_FACTOR = 1.1  # T / (t1 − t0) of the trigonometric basis
 AXES = ("x", "y", "z")
