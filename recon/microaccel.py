@@ -15,11 +15,13 @@ the atmosphere, which co-rotates with the Earth: the Greenwich velocity), so −
 a free body in the decelerating capsule drifts forward. ω̇ is the absolute angular acceleration in
 body axes (the same in the inertial and body frames, since ω × ω = 0).
 
-Uncertainty (``microacceleration_sigma``): linear propagation of the reconstruction's formal
-attitude and ω σ (independent components) through ∂b/∂δθ (gravity gradient and aerodynamic
-terms turn with the attitude) and ∂b/∂ω, and the model error of the drag acceleration
-(``aerodynamics.drag_relative_sigma``, 25 % by default: the density model and C_D S/m, which
-dominate the total at Foton heights); the σ of ω̇ is not in the products and is not included.
+Uncertainty (``microacceleration_sigma``): linear propagation of the reconstruction's 1-σ of the
+attitude, ω and ω̇ (``attitude_sigma``, ``omega_sigma``, ``omega_dot_sigma``; their components
+taken as independent, since the products carry no joint covariance) through ∂b/∂δθ (gravity
+gradient and aerodynamic terms turn with the attitude), ∂b/∂ω and ∂b/∂ω̇ = [ρ×], and the model
+error of the drag acceleration (``aerodynamics.drag_relative_sigma``, 25 % by default: the density
+model and C_D S/m). A product without ``omega_dot_sigma`` (the kinematic filter's, whose ω̇ is a
+difference of rates) gives a σ without the ω̇ part, and its attribute ``sigma_terms`` says so.
 """
 
 from __future__ import annotations
@@ -56,9 +58,10 @@ def terms(q, omega, omega_dot, r_greenwich_m, v_greenwich_m_s, density_kg_m3, po
 
 
 def sigma(q, omega, attitude_sigma_rad, omega_sigma_rad_s, r_greenwich_m, v_greenwich_m_s, density_kg_m3, points_body_m,
-          ballistic_m2_kg, gm=GM_EARTH, drag_relative_sigma=0.0):
-    """1-σ (n, p, 3) [m/s²] of the total from the attitude and ω σ (independent components) and the
-    relative error ``drag_relative_sigma`` of the drag acceleration (density model, C_D S/m)."""
+          ballistic_m2_kg, gm=GM_EARTH, drag_relative_sigma=0.0, omega_dot_sigma_rad_s2=None):
+    """1-σ (n, p, 3) [m/s²] of the total from the attitude, ω and (when given) ω̇ σ (independent
+    components) and the relative error ``drag_relative_sigma`` of the drag acceleration (density
+    model, C_D S/m)."""
     rho_pt = np.asarray(points_body_m, float)
     r_b = quat.rotate_inverse(q, r_greenwich_m)
     rn = np.linalg.norm(r_b, axis=-1)
@@ -80,6 +83,9 @@ def sigma(q, omega, attitude_sigma_rad, omega_sigma_rad_s, r_greenwich_m, v_gree
     var = (np.einsum("npij,nj->npi", j_att**2, np.asarray(attitude_sigma_rad, float) ** 2)
            + np.einsum("npij,nj->npi", j_w**2, np.asarray(omega_sigma_rad_s, float) ** 2)
            + (drag_relative_sigma * a_b[:, None, :]) ** 2)
+    if omega_dot_sigma_rad_s2 is not None:
+        # −ω̇ × ρ = ρ × ω̇ = [ρ×] ω̇
+        var = var + np.einsum("pij,nj->npi", quat.skew(rho_pt) ** 2, np.asarray(omega_dot_sigma_rad_s2, float) ** 2)
     return np.sqrt(var)
 
 
@@ -101,14 +107,15 @@ def points_from_params(params):
     return names, pts
 
 
-def from_product(product, params, orbit, density, *, points=None, times=None):
+def from_product(product, params, orbit, density, *, points=None, times=None, drag_relative_sigma=None):
     """The ``microacceleration`` product from a reconstruction product (an xarray Dataset with
     ``quaternion``, ``omega`` and ``omega_dot`` (rad s-2) on ``time``).
 
     ``orbit`` has ``state(t_s) -> (r, v)`` (Greenwich, s from ``orbit.epoch``), ``density(r, times)``
     gives ρ_a [kg/m³]; ``points`` = (names, (p, 3)) default :func:`points_from_params`;
-    ``times`` restricts to a sub-span (datetime64 array). Clear errors for a product without the
-    state it needs or a span it does not cover.
+    ``times`` restricts to a sub-span (datetime64 array); ``drag_relative_sigma`` overrides the
+    parameter file's (0: the σ of the reconstruction alone). Clear errors for a product without
+    the state it needs or a span it does not cover.
     """
     import xarray as xr
 
@@ -137,10 +144,16 @@ def from_product(product, params, orbit, density, *, points=None, times=None):
     q = quat.normalize(prod["quaternion"].values)
     c = float(params.aerodynamics.ballistic_m2_kg)
     out = terms(q, prod["omega"].values, prod["omega_dot"].values, r, v, rho, pts, c)
+    eps_d = float(params.aerodynamics.drag_relative_sigma if drag_relative_sigma is None else drag_relative_sigma)
     sig = np.full(out["total"].shape, np.nan)
+    sig_terms = "none: the source product has no attitude_sigma and omega_sigma"
     if "attitude_sigma" in prod and "omega_sigma" in prod:
+        wd_sig = prod["omega_dot_sigma"].values if "omega_dot_sigma" in prod else None
         sig = sigma(q, prod["omega"].values, prod["attitude_sigma"].values, prod["omega_sigma"].values, r, v, rho, pts, c,
-                    drag_relative_sigma=float(params.aerodynamics.drag_relative_sigma))
+                    drag_relative_sigma=eps_d, omega_dot_sigma_rad_s2=wd_sig)
+        sig_terms = "attitude, omega, " + ("omega_dot, " if wd_sig is not None else "") + f"drag model ({eps_d:g})"
+        if wd_sig is None:
+            sig_terms += " (the source has no omega_dot_sigma: its omega_dot error is not included)"
     dims = ("time", "point", "axis")
     unit = {"units": "m s-2"}
     ds = xr.Dataset(
@@ -149,9 +162,9 @@ def from_product(product, params, orbit, density, *, points=None, times=None):
          "accel_gravity_gradient": (dims, out["gravity_gradient"], {**unit, "long_name": "(mu/R^3) [3 (e.rho) e - rho]"}),
          "accel_rotation": (dims, out["rotation"], {**unit, "long_name": "-omega_dot x rho - omega x (omega x rho)"}),
          "accel_aerodynamic": (dims, out["aerodynamic"], {**unit, "long_name": "-F_aero/m = +1/2 c rho_a |v| v"}),
-         "microacceleration_sigma": (dims, sig, {**unit, "long_name": "1-sigma from the attitude and omega sigma and the drag "
-                                                 "model error (omega_dot sigma not included)"}),
+         "microacceleration_sigma": (dims, sig, {**unit, "long_name": "1-sigma from the source's sigma and the drag model "
+                                                 "error (independent components)", "sigma_terms": sig_terms}),
          "point_location": (("point", "axis"), pts, {"units": "m", "long_name": "point in body axes from the centre of mass"})},
         coords={"time": prod["time"].values, "point": names, "axis": ["x", "y", "z"]},
-        attrs={"source_method": str(product.attrs.get("method", "")), "ballistic_m2_kg": c})
+        attrs={"source_method": str(product.attrs.get("method", "")), "ballistic_m2_kg": c, "sigma_terms": sig_terms})
     return ds

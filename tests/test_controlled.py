@@ -257,14 +257,18 @@ def test_embedded_flight_points_and_slews(embedded):
 def test_two_hours_with_the_slew_dynamic_fails_kinematic_holds(embedded):
     """2 h from 9.5 h (the 90° slew at 10 h, then the hold off the Sun): lsq_dynamic on its
     default intervals (6200 s, overlap 800 s: two, both holding the slew) fails visibly — no
-    interval ok, weighted RMS ≫ 1; lsq_kinematic holds (attitude RMS ≤ 0.3° against the truth)."""
+    interval ok, each either with weighted RMS ≫ 1 or with no solution at all (the global stage
+    found no candidate that fits: NaN RMS and a message saying so); lsq_kinematic holds (attitude
+    RMS ≤ 0.3° against the truth)."""
     params, tel, truth_ds = embedded
     start = at_seconds(34200.0, as_datetime64(params.simulation.start))
     chain = lsq_dynamic.reconstruct(tel, params, sensors=SENSORS, start=start, duration_s=7200.0)
     wrms = [float(np.sqrt(f.sigma2)) for f in chain.fits]
     print(f"\nlsq_dynamic, 2 h with the slew: {[str(f.status) for f in chain.fits]}, weighted RMS {np.round(wrms, 2).tolist()}")
     assert not any(f.ok for f in chain.fits)
-    assert min(wrms) > 3.0
+    for f, r in zip(chain.fits, wrms, strict=True):
+        assert r > 3.0 or (np.isnan(r) and "no candidate" in f.message), (str(f.status), r, f.message)
+    assert any(r > 3.0 for r in wrms)  # at least one interval shows the misfit itself
     prod = chain.to_dataset()
     assert np.isnan(prod.quaternion.values).all() or len(prod.status) == len(chain.fits)
     kin = lsq_kinematic.reconstruct(tel, params, sensors=SENSORS, start=start, duration_s=7200.0)

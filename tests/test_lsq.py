@@ -23,9 +23,11 @@ THETA_TRUE = np.array([1.0, 0.0, 0.0, 0.6, -0.25, 0.15, 0.0, 0.0, 0.0, 3e-5, 0.0
 
 
 def _cfg(estimate_p=(True, False, False), estimate_k=(True, True, True), estimate_m=(False, False, False),
-         estimate_m0=(True, False, False)):
+         estimate_m0=(True, False, False), mounting_sigma_deg=0.0):
+    # mounting_sigma_deg 0: the scenarios' magnetometers are mounted exactly as the file says
     return {"satellite": "test", "inertia_kgm2": INERTIA, "gyro": {"sensor_to_body": np.eye(3).tolist()},
-            "magnetometers": {s: {"sensor_to_body": MOUNTS[s].tolist(), "use": True, "noise_nT": SIGMA[s]} for s in MOUNTS},
+            "magnetometers": {s: {"sensor_to_body": MOUNTS[s].tolist(), "use": True, "noise_nT": SIGMA[s],
+                                  "mounting_sigma_deg": mounting_sigma_deg} for s in MOUNTS},
             "aerodynamics": {"p_m3": [1.0, 0.0, 0.0], "estimate": list(estimate_p)},
             "gyrostatic": {"k_kgm2_s": [0.0, 0.0, 0.0], "estimate": list(estimate_k)},
             "dipole": {"m_Am2": [0.0, 0.0, 0.0], "estimate": list(estimate_m)},
@@ -34,6 +36,17 @@ def _cfg(estimate_p=(True, False, False), estimate_k=(True, True, True), estimat
 
 def _model(**estimate):
     return DynamicModel.from_params(SatelliteParams.from_dict(_cfg(**estimate)))
+
+
+def _mean_nees(scenario, model, rng, n_real, mounting_sigma_rad):
+    nees = []
+    for _ in range(n_real):
+        meas = scenario.measurements(rng, mounting_sigma_rad)
+        fit = fit_interval(model, scenario.env, meas, _near_truth(scenario, model, rng), scenario.t1)
+        assert fit.ok, fit.message
+        e = scenario.z_true_free(model, fit.point)
+        nees.append(e @ np.linalg.solve(fit.covariance, e))
+    return float(np.mean(nees))
 
 
 class Scenario:
@@ -54,9 +67,19 @@ class Scenario:
         b = quat.rotate_inverse(q, self.env.at(self.t)[3])
         self.clean = np.stack([b @ MOUNTS[s] + BIAS[s] for s in MOUNTS], axis=1)  # v_sensor = Mᵀ v_body
 
-    def measurements(self, rng):
+    def measurements(self, rng, mounting_sigma_rad=0.0):
+        """Noisy readings; with ``mounting_sigma_rad`` each sensor is really mounted by R(δ_s) M_s,
+        δ_s ~ N(0, σ² I) drawn anew (the readings of the truth body field, v_sensor = (R(δ) M)ᵀ v_body)."""
         noise = np.stack([rng.normal(0.0, SIGMA[s], (len(self.t), 3)) for s in MOUNTS], axis=1)
-        return Measurements(self.t.copy(), self.clean + noise)
+        if mounting_sigma_rad == 0.0:
+            return Measurements(self.t.copy(), self.clean + noise)
+        q, _ = self.truth.state(self.t)
+        b = quat.rotate_inverse(q, self.env.at(self.t)[3])
+        turned = []
+        for s in MOUNTS:
+            r_delta = quat.to_matrix(quat.from_rotation_vector(rng.normal(0.0, mounting_sigma_rad, 3)))
+            turned.append(b @ (r_delta @ MOUNTS[s]) + BIAS[s])
+        return Measurements(self.t.copy(), np.stack(turned, axis=1) + noise)
 
     def z_true_free(self, model, guess):
         """Truth z relative to the estimate's reference attitude (δφ in the body frame)."""
@@ -119,6 +142,50 @@ def test_centred_residual_jacobian_against_finite_differences(scenario):
         assert np.max(np.abs(fd - jr[:, j])) <= 1e-4 * np.max(np.abs(jr[:, j])), integrate.Z_NAMES[np.flatnonzero(model.free)[j]]
 
 
+def test_omega_dot_sigma_is_the_motion_equations_jacobian_against_finite_differences(scenario):
+    """omega_dot_sigma with a rank-one covariance u uᵀ is |∂ω̇/∂z · u|: compare with the central
+    difference of ω̇ along solutions re-integrated from z ± ε u (every free component in turn); and
+    the density-model term is the aerodynamic torque's part of ω̇."""
+    import dataclasses
+
+    from recon.estimation.lsq_dynamic import omega_dot, omega_dot_sigma
+
+    model = _model()
+    guess = _near_truth(scenario, model, np.random.default_rng(4))
+    t = np.linspace(50.0, 850.0, 9)
+
+    def solved(point):
+        return integrate.integrate_attitude(model.body, scenario.env, 0.0, point.q0, point.w0, point.theta, 900.0,
+                                            sensitivities=True, rtol=1e-11)
+
+    class _Fit:  # what omega_dot and omega_dot_sigma read of a fit
+        def __init__(self, point, cov=None):
+            self.point, self.solution, self.free, self.covariance = point, solved(point), model.free, cov
+
+        def state(self, ts):
+            return self.solution.state(ts)
+
+    n = int(model.free.sum())
+    scale = np.array([1e-5] * 3 + [1e-7] * 3 + [1e-3] * 3 + [1e-3] * 3 + [1e-2] * 3 + [1e-7] * 3)[model.free]
+    for j in range(n):
+        u = np.zeros(n)
+        u[j] = scale[j]
+        dz = np.zeros(integrate.N_Z)
+        dz[model.free] = u
+        sig = omega_dot_sigma(model, _Fit(guess, np.outer(u, u)), scenario.env, t)
+        fd = (omega_dot(model, _Fit(guess.updated(dz)), scenario.env, t)
+              - omega_dot(model, _Fit(guess.updated(-dz)), scenario.env, t)) / 2.0
+        name = integrate.Z_NAMES[np.flatnonzero(model.free)[j]]
+        assert np.max(np.abs(np.abs(fd) - sig)) <= 1e-4 * np.max(np.abs(fd)) + 1e-16, name
+    # the density-model term alone (zero covariance, ε_D = 1) is |ω̇ − ω̇ without the aerodynamic torque|
+    fit = _Fit(guess, np.zeros((n, n)))
+    no_aero = _Fit(dataclasses.replace(guess, theta=np.where(np.arange(12) < 3, 0.0, guess.theta)))
+    no_aero.solution = fit.solution  # the same curve, ω̇ without M_a
+    aero = np.abs(omega_dot(model, fit, scenario.env, t) - omega_dot(model, no_aero, scenario.env, t))
+    assert np.allclose(omega_dot_sigma(model, fit, scenario.env, t, drag_relative_sigma=1.0), aero, rtol=1e-9, atol=1e-18)
+    assert aero.max() > 0
+
+
 def test_bias_is_the_residual_mean_and_recovered(scenario):
     model = _model()
     meas = scenario.measurements(np.random.default_rng(5))
@@ -139,19 +206,26 @@ def test_nees_is_consistent_with_the_formal_covariance(long_scenario):
     """≥ 20 noise realisations on a default-length (6200 s) interval, truth model = estimation
     model: mean NEES inside the 95 % χ² bounds. (On 1800 s, where p1 is known to only ~70 %,
     the linearised covariance is too small: mean NEES ≈ 18–21 for 11 parameters.)"""
-    scenario = long_scenario
     model = _model()
     n = int(model.free.sum())
-    rng = np.random.default_rng(2024)
-    nees = []
-    for _ in range(20):
-        meas = scenario.measurements(rng)
-        fit = fit_interval(model, scenario.env, meas, _near_truth(scenario, model, rng), scenario.t1)
-        assert fit.ok, fit.message
-        e = scenario.z_true_free(model, fit.point)
-        nees.append(e @ np.linalg.solve(fit.covariance, e))
+    nees = _mean_nees(long_scenario, model, np.random.default_rng(2024), 20, 0.0)
     lo, hi = chi2.ppf(0.025, 20 * n) / 20, chi2.ppf(0.975, 20 * n) / 20
-    assert lo <= np.mean(nees) <= hi, (np.mean(nees), lo, hi)
+    assert lo <= nees <= hi, (nees, lo, hi)
+
+
+def test_mounting_errors_are_covered_by_the_consider_covariance(long_scenario):
+    """Sensors really mounted by R(δ_s) M_s, δ_s ~ N(0, (0.1°)²) per axis, drawn anew in each of 20
+    realisations: with ``mounting_sigma_deg`` 0.1 the covariance (formal + mounting consider,
+    lsq_dynamic.with_mounting_consider) gives a mean NEES inside the 95 % χ² bounds; the formal
+    covariance alone (``mounting_sigma_deg`` 0) is too small (mean NEES above the bound)."""
+    sig = np.deg2rad(0.1)
+    considered = DynamicModel.from_params(SatelliteParams.from_dict(_cfg(mounting_sigma_deg=0.1)))
+    n = int(considered.free.sum())
+    lo, hi = chi2.ppf(0.025, 20 * n) / 20, chi2.ppf(0.975, 20 * n) / 20
+    nees = _mean_nees(long_scenario, considered, np.random.default_rng(7), 20, sig)
+    assert lo <= nees <= hi, (nees, lo, hi)
+    nees_formal = _mean_nees(long_scenario, _model(), np.random.default_rng(7), 20, sig)
+    assert nees_formal > hi, (nees_formal, hi)
 
 
 def test_global_stage_needs_no_prior_knowledge(foton_orbit):

@@ -102,3 +102,38 @@ def test_bad_input(tmp_path):
     ds["omega_dot"] = (("time", "axis"), np.zeros((3, 3)))
     with pytest.raises(ValueError, match="not covered"):
         microaccel.from_product(ds, "params/foton_m3.yaml", None, None, times=np.array(["2007-09-14T13:00"], "datetime64[ns]"))
+
+
+def test_sigma_matches_monte_carlo_of_the_terms():
+    """microaccel.sigma against the spread of microaccel.terms over 20000 draws of independent
+    attitude, ω and ω̇ errors of the given σ (each term's σ separately, so a wrong partial of any
+    one of them shows): linear propagation ≈ the sample standard deviation to ~3 %."""
+    rng = np.random.default_rng(11)
+    q = np.array([[0.8, 0.2, -0.5, 0.26]]) / np.linalg.norm([0.8, 0.2, -0.5, 0.26])
+    w = np.array([[0.006, -0.004, 0.007]])
+    wd = np.array([[2e-6, -1e-6, 3e-6]])
+    r = np.array([[4.1e6, -3.9e6, 3.5e6]])
+    v = np.array([[4000.0, 5200.0, -2900.0]])
+    rho, c = np.array([2e-11]), 0.0034
+    base = microaccel.terms(q, w, wd, r, v, rho, POINTS, c)["total"][0]
+    n = 20000
+    cases = {"attitude": (np.array([[1e-3, 2e-3, 1.5e-3]]), np.zeros((1, 3)), np.zeros((1, 3))),
+             "omega": (np.zeros((1, 3)), np.array([[3e-6, 5e-6, 4e-6]]), np.zeros((1, 3))),
+             "omega_dot": (np.zeros((1, 3)), np.zeros((1, 3)), np.array([[2e-8, 1e-8, 3e-8]]))}
+    for name, (s_att, s_w, s_wd) in cases.items():
+        sig = microaccel.sigma(q, w, s_att, s_w, r, v, rho, POINTS, c, omega_dot_sigma_rad_s2=s_wd)[0]
+        d_att = rng.normal(size=(n, 3)) * s_att
+        qs = np.array([np.concatenate([[1.0], 0.5 * d]) for d in d_att])
+        qs = np.array([_mul(q[0], x / np.linalg.norm(x)) for x in qs])  # q ⊗ δq: a body-frame error
+        out = microaccel.terms(qs, w + rng.normal(size=(n, 3)) * s_w, wd + rng.normal(size=(n, 3)) * s_wd,
+                               np.repeat(r, n, 0), np.repeat(v, n, 0), np.repeat(rho, n), POINTS, c)["total"]
+        spread = np.std(out - base, axis=0)
+        assert np.allclose(spread, sig, rtol=0.03, atol=1e-3 * sig.max()), name
+
+
+def _mul(a, b):
+    """Hamilton product (scalar first) without recon, for the test's perturbed attitudes."""
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])

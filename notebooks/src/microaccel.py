@@ -37,6 +37,8 @@ t_span = (-60.0, float(seconds_since(src.time.values[-1], epoch)) + 60.0)
 density = density_function(cfg, epoch, t_span)  # the estimator's atmosphere (atmosphere.model)
 names, pts = microaccel.points_from_params(cfg)
 ma = microaccel.from_product(src, cfg, orbit, density, points=(names, pts))
+# the σ of the reconstruction alone (no drag-model term): the test of the gravity-gradient + rotation part
+sig_rec = microaccel.from_product(src, cfg, orbit, density, points=(names, pts), drag_relative_sigma=0.0)["microacceleration_sigma"]
 path = io.write_product(ma, resolve(out_dir), "microacceleration", params=cfg, input_path=resolve(telemetry))
 print(f"{len(names)} points × {ma.sizes['time']} times from {source} → {path}")
 truth_path = resolve(telemetry).with_name("truth.nc")
@@ -85,10 +87,12 @@ if truth is not None:
         err = np.linalg.norm(gr - gr_t, axis=1)
         tot = ma.microacceleration.values[:, k] - true["total"][:, k]
         inside = np.all(np.abs(tot) <= 3 * ma.microacceleration_sigma.values[:, k], axis=1)
+        inside_gr = np.all(np.abs(gr - gr_t) <= 3 * sig_rec.values[:, k], axis=1)
         rows.append({"point": n, "|ρ| [m]": np.linalg.norm(pts[k]).round(2), "GG+rot error RMS [m/s²]": f"{validation.rms(err):.2e}",
                      "total error RMS [m/s²]": f"{validation.rms(np.linalg.norm(tot, axis=1)):.2e}",
                      "aero error RMS [m/s²]": f"{validation.rms(np.linalg.norm(ma.accel_aerodynamic.values[:, k] - true['aerodynamic'][:, k], axis=1)):.2e}",
-                     "total within 3σ": f"{inside.mean():.1%}"})
+                     "total within 3σ": f"{inside.mean():.1%}",
+                     "GG+rot within its 3σ (no drag term)": f"{inside_gr.mean():.1%}"})
     table = pd.DataFrame(rows)
     print(table.to_string(index=False))
     io.write_csv(table, resolve(out_dir) / f"microaccel_vs_truth_{source}.csv", index=False)

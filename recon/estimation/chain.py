@@ -113,18 +113,23 @@ def blend_weight(t_s, lo, hi):
     return 3 * s**2 - 2 * s**3, (6 * s - 6 * s**2) / (hi - lo)
 
 
-def blended_state(fits, bounds, t_s, omega_dot_of):
-    """(q, ω, ω̇, attitude σ, ω σ) of the blended series at t_s: one interval's solution outside the
-    overlaps, across an overlap a C¹ blend of the two (the attitude by a partial rotation from one to
-    the other, ω and ω̇ linearly with the weight's derivative term); ``omega_dot_of(k, t)`` gives
-    ω̇ of interval k's solution. NaN where no ``ok`` solution covers a time."""
+def blended_state(fits, bounds, t_s, omega_dot_of, omega_dot_sigma_of=None):
+    """(q, ω, ω̇, attitude σ, ω σ, ω̇ σ) of the blended series at t_s: one interval's solution outside
+    the overlaps, across an overlap a C¹ blend of the two (the attitude by a partial rotation from
+    one to the other, ω and ω̇ linearly with the weight's derivative term); ``omega_dot_of(k, t)``
+    gives ω̇ of interval k's solution, ``omega_dot_sigma_of(k, t)`` its 1-σ (NaN without it). The
+    σ are blended with the same weight (the two solutions' errors taken as fully correlated: an
+    upper bound of the blend's σ). NaN where no ``ok`` solution covers a time."""
     q, w, sa, sw, own = stitched_state(fits, bounds, t_s)
     t_s = np.asarray(t_s, float)
     wd = np.full((len(t_s), 3), np.nan)
+    swd = np.full((len(t_s), 3), np.nan)
     for k, fit in enumerate(fits):
         m = own == k
         if m.any() and fit.ok:
             wd[m] = omega_dot_of(k, np.clip(t_s[m], fit.t0, fit.t1))
+            if omega_dot_sigma_of is not None:
+                swd[m] = omega_dot_sigma_of(k, np.clip(t_s[m], fit.t0, fit.t1))
     for k in range(len(fits) - 1):
         fa, fb = fits[k], fits[k + 1]
         lo, hi = bounds[k + 1][0], bounds[k][1]
@@ -145,4 +150,6 @@ def blended_state(fits, bounds, t_s, omega_dot_of):
         sab, swb = fb.state_sigma(tm)
         sa[m] = (1 - wgt)[:, None] * saa + wgt[:, None] * sab
         sw[m] = (1 - wgt)[:, None] * swa + wgt[:, None] * swb
-    return q, w, wd, sa, sw
+        if omega_dot_sigma_of is not None:
+            swd[m] = (1 - wgt)[:, None] * omega_dot_sigma_of(k, tm) + wgt[:, None] * omega_dot_sigma_of(k + 1, tm)
+    return q, w, wd, sa, sw, swd

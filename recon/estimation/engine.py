@@ -39,7 +39,7 @@ from .. import dynamics
 from .status import Status
 
 __all__ = ["Evaluation", "IntervalFit", "refine", "fit_with_rejection", "judge", "scaled_condition", "with_overrides",
-           "STALL_STEP", "STALL_GAIN"]
+           "consider_covariance", "STALL_STEP", "STALL_GAIN"]
 
 #: Largest Mahalanobis GN step accepted as converged once the accepted steps gain nothing (a stall).
 STALL_STEP = 0.5
@@ -134,6 +134,18 @@ def with_overrides(settings, **changes):
     from dataclasses import replace
 
     return replace(settings, **changes)
+
+
+def consider_covariance(normal, j_z, j_c, cov_c):
+    """What consider parameters c add to the covariance of ẑ: (G P_c Gᵀ, G).
+
+    ẑ minimises Σ r(z, c)² at the assumed c = 0; a true c shifts it by δẑ = G c with
+    G = ∂ẑ/∂c = −(J_zᵀ J_z)⁻¹ J_zᵀ J_c (``normal`` = J_zᵀ J_z, prior rows included; ``j_z``,
+    ``j_c`` the whitened Jacobians of the data rows with respect to z and c), so
+    Cov ẑ = σ̂² (J_zᵀ J_z)⁻¹ + G P_c Gᵀ (Bierman's consider covariance).
+    """
+    gain = -np.linalg.solve(normal, j_z.T @ j_c)
+    return gain @ cov_c @ gain.T, gain
 
 
 def scaled_condition(jtj) -> float:

@@ -488,8 +488,7 @@ def _with_mounting(start: Estimate0, layout: KinematicLayout, sensors: SensorMod
 def _mounting_prior(sensors: SensorModel) -> np.ndarray:
     """Covariance (3 s, 3 s) [rad²] of the mounting states at a start; a sensor given σ = 0 keeps
     a tiny one, since the information form needs a regular covariance."""
-    sig = np.maximum(np.asarray(sensors.mounting_sigma_rad, float), 1e-9)
-    return np.diag(np.repeat(sig**2, 3))
+    return sensors.mounting_covariance(floor_rad=1e-9)
 
 
 def filter_step(model: KinematicFilterModel, x, info, q_ref, nodes, s_mid, pairs, y, kvar, L, *, reject_sigma=None,

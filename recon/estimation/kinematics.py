@@ -219,9 +219,8 @@ class RateFit:
         """The smooth rate in body axes (n, 3) at t [rad/s] (M ω_sensor, bias not removed)."""
         return self.sensor_value(t) @ self.mount.T
 
-    def derivative(self, t):
-        """d/dt of the smooth body rate (n, 3) at t [rad/s²]: the angular acceleration ω̇ of the
-        kinematic solution (the bias is constant), from the derivative of the trigonometric basis."""
+    def _design_derivative(self, t):
+        """d/dt of the trigonometric basis at t, (n, 2 K_max + 1)."""
         t = np.atleast_1d(np.asarray(t, float))
         order = (self.coef.shape[0] - 1) // 2
         a = np.zeros((len(t), 2 * order + 1))
@@ -230,7 +229,20 @@ class RateFit:
             arg = np.outer(t - self.t0, k)
             a[:, 1::2] = -k * np.sin(arg)  # d/dt cos = −k sin
             a[:, 2::2] = k * np.cos(arg)  # d/dt sin = k cos
-        return (a @ self.coef) @ self.mount.T
+        return a
+
+    def derivative(self, t):
+        """d/dt of the smooth body rate (n, 3) at t [rad/s²]: the angular acceleration ω̇ of the
+        kinematic solution (the bias is constant), from the derivative of the trigonometric basis."""
+        return (self._design_derivative(t) @ self.coef) @ self.mount.T
+
+    def derivative_sigma(self, t):
+        """Formal 1-σ (n, 3) [rad/s²] of :meth:`derivative` (ȧᵀ Cov ȧ per sensor axis, independent
+        sensor axes turned into the body as :meth:`sigma` does): the smoothing noise alone, not the
+        truncation of the series."""
+        a = self._design_derivative(t)
+        var = np.maximum(np.einsum("np,kpq,nq->nk", a, self.cov, a), 0.0)
+        return np.sqrt(var @ (self.mount**2).T)
 
     def sensor_sigma(self, t):
         """Formal 1-σ (n, 3) of the smooth readings at t (aᵀ Cov a per axis)."""

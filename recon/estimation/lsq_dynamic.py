@@ -35,7 +35,7 @@ from .. import dynamics
 from .. import quaternion as quat
 from ..integrate import Z_ATTITUDE, Z_NAMES, Z_OMEGA, Z_THETA, Z_UNITS, integrate_attitude
 from .chain import Chain, blended_state, interval_bounds, owners
-from .engine import Evaluation, IntervalFit, fit_with_rejection, refine, with_overrides
+from .engine import Evaluation, IntervalFit, consider_covariance, fit_with_rejection, refine, with_overrides
 from .first_stage import distinct_candidates, kinematic_candidates, screen_magnitudes
 from .products import attitude_series, interval_series, interval_tables, sample_residuals, sensor_mountings
 from .progress import Progress
@@ -152,7 +152,33 @@ def fit_interval(model: DynamicModel, env, meas: Measurements, guess: InitialSta
     """One interval from ``guess``: LM → GN with k·σ rejection and the verdict (engine)."""
     settings = settings or _default_settings()
     problem = DynamicProblem(model, env, guess.t0, t1, settings.rtol)
-    return fit_with_rejection(problem, meas, guess, settings, model.free, lm=lm)
+    return with_mounting_consider(problem, meas, fit_with_rejection(problem, meas, guess, settings, model.free, lm=lm))
+
+
+def with_mounting_consider(problem: DynamicProblem, meas: Measurements, fit: IntervalFit) -> IntervalFit:
+    """The fit with the magnetometers' mounting errors δ_s (``mounting_sigma_deg``) as consider
+    parameters in its covariance: P_z = σ̂² (JᵀJ)⁻¹ + G P_δ Gᵀ, G = ∂ẑ/∂δ (docs/METHODS.md §1b).
+
+    A mounting error leaves the residuals at the noise level (it rotates each sensor by hundredths
+    of a degree) but turns the fitted body frame by about the sensors' mean δ, and its rate by
+    δ × ω: without it the formal σ of the attitude and ω are 2–3 times smaller than the errors on
+    a simulated flight with 0.01–0.06° mountings. Uses the fit's own solution and its samples
+    kept; a fit without a covariance, or sensors without a mounting σ, are returned as they are.
+    """
+    sensors = problem.model.sensors
+    if fit.covariance is None or fit.solution is None or not sensors.has_mounting_error:
+        return fit
+    kept = meas.with_rejected(fit.rejected)
+    h, jac = model_field(problem.model, fit.solution, problem.env, kept.t_s, jacobian=True)
+    jac = np.concatenate([jac, sensors.mounting_jacobian(h)], axis=-1)
+    full_free = np.concatenate([fit.free, np.ones(jac.shape[-1] - len(fit.free), bool)])
+    _, jr, _, _, _ = centred_residuals(sensors, kept, h, jac, full_free)
+    nf = int(fit.free.sum())
+    j_z = jr[:, :nf]
+    _, j_p = problem.model.prior_rows(fit.point.theta, fit.free)
+    add, _ = consider_covariance(j_z.T @ j_z + j_p.T @ j_p, j_z, jr[:, nf:], sensors.mounting_covariance())
+    fit.covariance = fit.covariance + add
+    return fit
 
 
 def _default_settings():
@@ -541,6 +567,30 @@ def omega_dot(model: DynamicModel, fit, env, t_s):
                      for t, qi, wi in zip(np.atleast_1d(t_s), np.atleast_2d(q), np.atleast_2d(w), strict=True)])
 
 
+def omega_dot_sigma(model: DynamicModel, fit, env, t_s, drag_relative_sigma=0.0):
+    """1-σ (n, 3) [rad/s²] of ω̇ at t_s: ω̇ = f_ω(q, ω; θ) along the solution, so
+    ∂ω̇/∂z = ∂f_ω/∂y · S(t) + ∂f_ω/∂θ and P_ω̇ = (∂ω̇/∂z) P_z (∂ω̇/∂z)ᵀ, with S(t) = ∂(q, ω)/∂z
+    of the variational equations and P_z the fit's covariance; plus the density model's error in
+    the aerodynamic torque, (ε_D I⁻¹ M_a)² per axis, ε_D = ``drag_relative_sigma`` (the
+    magnetometer data fix q and ω, not the torque's variation along the interval: a model's ω̇
+    carries its torque error directly) (docs/METHODS.md, microaccelerations)."""
+    t = np.atleast_1d(np.asarray(t_s, float))
+    if fit.covariance is None:
+        return np.full((len(t), 3), np.nan)
+    q, w = fit.state(t)
+    sens = fit.solution.sensitivity(t)  # (n, 7, 18)
+    theta = fit.point.theta
+    out = np.empty((len(t), 3))
+    for i, ti in enumerate(t):
+        _, a, b = dynamics.rhs(ti, np.concatenate([q[i], w[i]]), theta, model.body, env, jacobian=True)
+        jac = a[4:7] @ sens[i]
+        jac[:, Z_THETA] += b[4:7]
+        jac = jac[:, fit.free]
+        aero = b[4:7, dynamics.THETA_AERO] @ theta[dynamics.THETA_AERO]  # I⁻¹ M_a: M_a is linear in p
+        out[i] = np.sqrt(np.einsum("ik,kl,il->i", jac, fit.covariance, jac) + (drag_relative_sigma * aero) ** 2)
+    return out
+
+
 def product(chain: Chain, *, step_s=10.0):
     """The ``lsq_dynamic`` product (CONVENTIONS): the series on a uniform grid — the interval
     solutions blended across each overlap so that attitude, ω and ω̇ are continuous
@@ -556,10 +606,15 @@ def product(chain: Chain, *, step_s=10.0):
     tel = seg.telemetry
     t_a, t_b = chain.bounds[0][0], chain.bounds[-1][1]
     t = np.arange(t_a, t_b + 1e-9, step_s)
-    q, w, wd, sa, sw = blended_state(fits, chain.bounds, t, lambda k, ts: omega_dot(model, fits[k], chain.envs[k], ts))
+    drag_sigma = float(seg.params.aerodynamics.drag_relative_sigma)
+    q, w, wd, sa, sw, swd = blended_state(fits, chain.bounds, t, lambda k, ts: omega_dot(model, fits[k], chain.envs[k], ts),
+                                          lambda k, ts: omega_dot_sigma(model, fits[k], chain.envs[k], ts, drag_sigma))
     data = attitude_series(t, q, w, sa, sw, chain.orbit, label="intervals blended across their overlaps")
     data["omega_dot"] = (("time", "axis"), wd, {"units": "rad s-2", "long_name": "absolute angular acceleration in body axes, "
                                                 "from the motion equations, blended across the overlaps (continuous)"})
+    data["omega_dot_sigma"] = (("time", "axis"), swd, {"units": "rad s-2", "long_name": "1-sigma of omega_dot: the covariance "
+                                                       "(mounting errors considered) through the motion equations, and the "
+                                                       "aerodynamic torque's density-model error (drag_relative_sigma)"})
     data["interval_index"] = ("time", owners(chain.bounds, t).astype(np.int16),
                               {"long_name": "interval whose solution the stitched series uses"})
     res, in_seg = sample_residuals(tel, epoch, t_a, t_b, model.sensors.sensors, lambda ts: owners(chain.bounds, ts), fits,

@@ -64,7 +64,7 @@ import numpy as np
 from .. import dynamics
 from .. import quaternion as quat
 from .chain import Chain, interval_bounds, owners, stitched_state
-from .engine import Evaluation, IntervalFit, fit_with_rejection
+from .engine import Evaluation, IntervalFit, consider_covariance, fit_with_rejection
 from .first_stage import attitude_independent_bias, wahba_rotation
 from .kinematics import (
     PERIOD_FACTOR,
@@ -313,8 +313,7 @@ def _consider_covariance(problem: KinematicProblem, meas: Measurements, fit: Kin
     h, jac = problem.model_field(sol, meas.t_s, jacobian=True)
     n_z = len(Z_NAMES)
     sensors = problem.model.sensors
-    sig_m = sensors.mounting_sigma_rad
-    with_mounting = sig_m is not None and bool(np.any(np.asarray(sig_m) > 0))
+    with_mounting = sensors.has_mounting_error
     if with_mounting:  # ∂ĥ/∂δ beside ∂ĥ/∂(z, c): one centring and whitening for all columns
         jac = np.concatenate([jac, sensors.mounting_jacobian(h)], axis=-1)
     full_free = np.concatenate([fit.free, np.ones(jac.shape[-1] - n_z, bool)])
@@ -323,13 +322,13 @@ def _consider_covariance(problem: KinematicProblem, meas: Measurements, fit: Kin
     n_c = 3 * problem.rate.coef.shape[0]
     j_z, j_c, j_d = jr[:, :nf], jr[:, nf:nf + n_c], jr[:, nf + n_c:]
     normal = j_z.T @ j_z
-    gain = -np.linalg.solve(normal, j_z.T @ j_c)
-    cov = fit.mag_covariance + gain @ _rate_cov(problem.rate) @ gain.T
+    add_c, gain = consider_covariance(normal, j_z, j_c, _rate_cov(problem.rate))
+    cov = fit.mag_covariance + add_c
     if not with_mounting:
         return cov, gain, sol, None, None
-    gain_m = -np.linalg.solve(normal, j_z.T @ j_d)
-    p_m = np.diag(np.repeat(np.asarray(sig_m, float) ** 2, 3))
-    return cov + gain_m @ p_m @ gain_m.T, gain, sol, gain_m, p_m
+    p_m = sensors.mounting_covariance()
+    add_m, gain_m = consider_covariance(normal, j_z, j_d, p_m)
+    return cov + add_m, gain, sol, gain_m, p_m
 
 
 @dataclass
@@ -551,12 +550,14 @@ def product(chain: KinematicChain, *, step_s=10.0):
     smooth = np.full((len(t), 3), np.nan)
     smooth_sigma = np.full((len(t), 3), np.nan)
     wdot = np.full((len(t), 3), np.nan)
+    wdot_sigma = np.full((len(t), 3), np.nan)
     for k, fit in enumerate(fits):
         m = own == k
         if m.any() and fit.ok:
             smooth[m] = fit.rate.sensor_value(t[m])
             smooth_sigma[m] = fit.rate.sensor_sigma(t[m])
             wdot[m] = fit.rate.derivative(t[m])
+            wdot_sigma[m] = fit.rate.derivative_sigma(t[m])
     q[~inside], w[~inside], sa[~inside], sw[~inside] = np.nan, np.nan, np.nan, np.nan
     data = attitude_series(t, q, w, sa, sw, chain.orbit, label="stitched")
     data["omega_sigma"][2]["long_name"] = "formal 1-sigma: magnetometer fit and rate-data smoothing"
@@ -564,9 +565,11 @@ def product(chain: KinematicChain, *, step_s=10.0):
     data["interval_index"] = ("time", own.astype(np.int16), {"long_name": "interval whose solution the series uses, -1 = none"})
     data["gyro_smooth"] = (("time", "axis"), smooth, {"units": "rad s-1", "long_name": "trigonometric-polynomial smoothing "
                                                       "of the rate-sensor readings (sensor frame, bias included)"})
-    wdot[~inside] = np.nan
+    wdot[~inside], wdot_sigma[~inside] = np.nan, np.nan
     data["omega_dot"] = (("time", "axis"), wdot, {"units": "rad s-2", "long_name": "absolute angular acceleration in body axes: "
                                                   "derivative of the smoothed rate"})
+    data["omega_dot_sigma"] = (("time", "axis"), wdot_sigma, {"units": "rad s-2", "long_name": "formal 1-sigma of omega_dot "
+                                                              "from the rate-smoothing noise"})
     data["gyro_smooth_sigma"] = (("time", "axis"), smooth_sigma,
                                  {"units": "rad s-1", "long_name": "formal 1-sigma of gyro_smooth"})
 

@@ -66,6 +66,17 @@ class SensorModel:
             out[:, k, :, 3 * k:3 * k + 3] = np.einsum("ji,njl->nil", self.mounts[k], skew[:, k])
         return out
 
+    def mounting_covariance(self, floor_rad=0.0) -> np.ndarray:
+        """P_δ (3 s, 3 s) [rad²] of the mounting errors δ_s (independent axes, ``mounting_sigma_deg``),
+        each σ at least ``floor_rad``; zeros without a mounting σ."""
+        sig = np.zeros(self.n_sensors) if self.mounting_sigma_rad is None else np.asarray(self.mounting_sigma_rad, float)
+        return np.diag(np.repeat(np.maximum(sig, floor_rad) ** 2, 3))
+
+    @property
+    def has_mounting_error(self) -> bool:
+        """Whether any sensor has a mounting σ > 0 (then the estimators carry it)."""
+        return self.mounting_sigma_rad is not None and bool(np.any(np.asarray(self.mounting_sigma_rad) > 0))
+
     @property
     def n_sensors(self) -> int:
         return len(self.sensors)
