@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from .paths import resolve  # noqa: E402
 
-__all__ = ["COLUMN_IN", "PAGE_IN", "STYLE", "use_style", "save", "break_wraps"]
+__all__ = ["COLUMN_IN", "PAGE_IN", "STYLE", "use_style", "save", "break_wraps", "residual_panel"]
 
 COLUMN_IN = 3.5
 PAGE_IN = 7.2
@@ -48,3 +48,19 @@ def break_wraps(angle_deg, jump_deg=180.0):
     a = np.array(angle_deg, dtype=float)
     a[1:][np.abs(np.diff(a)) > jump_deg] = np.nan
     return a
+
+
+def residual_panel(ax, product, t_ref, t_end=None, *, unit="m", lw=0.4, ylim_nT=1500.0):
+    """The residual panel of the source's figures: measured − model − bias of the product's first
+    used magnetometer, axes x, y, z, from ``t_ref`` (to ``t_end``) in minutes (``unit="m"``) or
+    hours (``"h"``) from ``t_ref`` [nT]."""
+    import numpy as np
+
+    res = product["residual"].sel(sensor=product["sensor_used"].values)
+    if t_end is not None:
+        res = res.sel(time_mag=slice(t_ref, t_end))
+    x = (res["time_mag"].values - t_ref) / np.timedelta64(1, unit)
+    for i, c in enumerate("xyz"):
+        ax.plot(x, res.values[:, 0, i], lw=lw, label=f"{res['sensor'].values[0]} {c}")
+    ax.set(ylabel="residual [nT]", xlabel=f"{'minutes' if unit == 'm' else 'hours'} from {str(t_ref)[:19]} UTC",
+           ylim=(-ylim_nT, ylim_nT))

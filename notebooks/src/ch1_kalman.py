@@ -79,11 +79,7 @@ ax[1].set(ylabel="Δγ [deg]")
 for i in range(3):
     ax[2].plot(h, np.rad2deg(f1.omega.values[:, i]), label=f"ω{i + 1}")
 ax[2].set(ylabel="ω [deg/s]")
-res = f1.residual.sel(sensor=f1.sensor_used.values)
-hr = (res.time_mag.values - t0) / np.timedelta64(1, "h")
-for i, c in enumerate("xyz"):
-    ax[3].plot(hr, res.values[:, 0, i], lw=0.3, label=f"{res.sensor.values[0]} {c}")
-ax[3].set(ylabel="residual [nT]", xlabel=f"hours from {str(t0)[:19]} UTC", ylim=(-1500, 1500))
+plots.residual_panel(ax[3], f1, t0, unit="h", lw=0.3)
 for a in (ax[0], ax[2], ax[3]):
     a.legend(ncol=4, loc="upper right", fontsize=6)
 ax[0].set_title(f"{cfg.satellite}: Kalman filter f1 (nodes at the integrator's steps)")

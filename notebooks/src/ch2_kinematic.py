@@ -83,11 +83,7 @@ for i in range(3):
     ax[1].plot(hg, np.rad2deg(tel.gyro.values[gsel, i]), f"C{i}.", ms=1.5, label=f"rate {'xyz'[i]} (sensor)")
     ax[1].plot(h, np.rad2deg(prod.gyro_smooth.values[sel, i]), f"C{i}-", lw=0.6)
 ax[1].set(ylabel="rate [deg/s]")
-res = prod.residual.sel(time_mag=slice(t_a, t_b), sensor=prod.sensor_used.values)
-hr = (res.time_mag.values - t_a) / np.timedelta64(1, "m")
-for i, c in enumerate("xyz"):
-    ax[2].plot(hr, res.values[:, 0, i], lw=0.4, label=f"{res.sensor.values[0]} {c}")
-ax[2].set(ylabel="residual [nT]", xlabel=f"minutes from {str(t_a)[:19]} UTC", ylim=(-1500, 1500))
+plots.residual_panel(ax[2], prod, t_a, t_b)
 for a in ax:
     a.legend(ncol=3, fontsize=6, loc="upper right")
 ax[0].set_title(f"{cfg.satellite}: batch kinematic method, interval {k} (lines: smooth fit, K = {prod.rate_order.values[k]})")
@@ -174,11 +170,7 @@ for i, (name, lab) in enumerate((("gamma", "γ"), ("delta", "δ"), ("beta", "β"
     ax[1].plot(h, plots.break_wraps(np.rad2deg(kf[name].values[sel])), f"C{i}-", label=f"{lab} smoother")
     ax[1].plot(h, plots.break_wraps(np.rad2deg(kf[f"filter_{name}"].values[sel])), f"C{i}--", lw=0.5, label=f"{lab} filter")
 ax[1].set(ylabel="angle [deg]", ylim=(-180, 180))
-res_kf = kf.residual.sel(time_mag=slice(t_a, t_b), sensor=kf.sensor_used.values)
-hr_kf = (res_kf.time_mag.values - t_a) / np.timedelta64(1, "m")
-for i, c in enumerate("xyz"):
-    ax[2].plot(hr_kf, res_kf.values[:, 0, i], lw=0.4, label=f"{res_kf.sensor.values[0]} {c}")
-ax[2].set(ylabel="residual [nT]", xlabel=f"minutes from {str(t_a)[:19]} UTC", ylim=(-1500, 1500))
+plots.residual_panel(ax[2], kf, t_a, t_b)
 for a in ax:
     a.legend(ncol=3, fontsize=6, loc="upper right")
 ax[0].set_title(f"{cfg.satellite}: kinematic Kalman filter (dashed) and RTS smoother, NIS/dof {run.nis_per_dof():.2f}")
