@@ -45,11 +45,22 @@ THETA_TORQUE = slice(9, 12)   # constant body torque M0 [N m]
 NORM_GAIN = 1e-3  # κ [1/s]
 
 
+#: Ξ(q) as a gather of q's components with signs: rows (−q1 −q2 −q3; q0 −q3 q2; q3 q0 −q1; −q2 q1 q0)
+_XI_INDEX = np.array([[1, 2, 3], [0, 3, 2], [3, 0, 1], [2, 1, 0]])
+_XI_SIGN = np.array([[-1.0, -1.0, -1.0], [1.0, -1.0, 1.0], [1.0, 1.0, -1.0], [-1.0, 1.0, 1.0]])
+
+
 def xi(q):
     """4×3 Ξ(q) with q ⊗ (0, w) = Ξ(q) w, for quaternions (..., 4) → (..., 4, 3)."""
-    q0, q1, q2, q3 = np.moveaxis(np.asarray(q, dtype=float), -1, 0)
-    rows = [[-q1, -q2, -q3], [q0, -q3, q2], [q3, q0, -q1], [-q2, q1, q0]]
-    return np.stack([np.stack(r, -1) for r in rows], -2)
+    # one gather and one (exact) sign flip: it is built for every filter and LSQ evaluation
+    return np.asarray(q, dtype=float)[..., _XI_INDEX] * _XI_SIGN
+
+
+def _cross_last(a, b):
+    """a × b over the last axis: np.cross's arithmetic, without its axis handling (the costlier part)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def to_body(q, u):
@@ -58,7 +69,7 @@ def to_body(q, u):
     q, u = np.asarray(q, dtype=float), np.asarray(u, dtype=float)
     q0, qv = q[..., :1], q[..., 1:]
     return ((q0 * q0 - np.sum(qv * qv, -1, keepdims=True)) * u + 2.0 * np.sum(qv * u, -1, keepdims=True) * qv
-            - 2.0 * q0 * np.cross(qv, u))
+            - 2.0 * q0 * _cross_last(qv, u))
 
 
 def to_body_jacobian(q, u):
@@ -66,7 +77,7 @@ def to_body_jacobian(q, u):
     q, u = np.asarray(q, dtype=float), np.asarray(u, dtype=float)
     q0, qv = q[..., 0], q[..., 1:]
     j = np.empty(np.broadcast_shapes(q.shape[:-1], u.shape[:-1]) + (3, 4))
-    j[..., 0] = 2.0 * q0[..., None] * u - 2.0 * np.cross(qv, u)
+    j[..., 0] = 2.0 * q0[..., None] * u - 2.0 * _cross_last(qv, u)
     j[..., 1:] = (-2.0 * u[..., :, None] * qv[..., None, :] + 2.0 * np.sum(qv * u, -1)[..., None, None] * np.eye(3)
                   + 2.0 * qv[..., :, None] * u[..., None, :] + 2.0 * q0[..., None, None] * skew(u))
     return j

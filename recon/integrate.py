@@ -20,13 +20,13 @@ compiled path cannot read.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.integrate import solve_ivp
 
 from . import dop853, dynamics
-from . import quaternion as quat
 
 __all__ = ["N_Z", "Z_NAMES", "Z_UNITS", "Z_ATTITUDE", "Z_OMEGA", "Z_THETA", "MAX_RATE_RAD_S", "MAX_NFEV", "METHODS",
            "AttitudeSolution", "initial_sensitivity", "integrate_attitude"]
@@ -76,6 +76,16 @@ class AttitudeSolution:
         y = self._eval(t, 0, dynamics.N_STATE)
         return y[..., 0:4], y[..., 4:7]
 
+    def state_sensitivity(self, t):
+        """(q, ω, S) at times t from one evaluation of the dense output: q (..., 4), ω (..., 3) and
+        S (..., 7, n) the *integrated* columns of ∂(q, ω)/∂z only (``columns``, in that order; all
+        18 when None), without the zero columns :meth:`sensitivity` fills in."""
+        if not self.with_sensitivity:
+            raise ValueError("this solution was integrated without variational equations")
+        y = self._eval(t)
+        n = dynamics.N_STATE
+        return y[..., 0:4], y[..., 4:n], y[..., n:].reshape(y.shape[:-1] + (n, (y.shape[-1] - n) // n))
+
     def sensitivity(self, t):
         """∂(q, ω)/∂z at times t, shape (..., 7, 18); columns not integrated are zero."""
         if not self.with_sensitivity:
@@ -96,6 +106,16 @@ def initial_sensitivity(q_ref):
     s[0:4, Z_ATTITUDE] = 0.5 * dynamics.xi(q_ref)
     s[4:7, Z_OMEGA] = np.eye(3)
     return s
+
+
+def _unit(q):
+    """q / |q| of one finite quaternion (the value of :func:`recon.quaternion.normalize`, in floats:
+    it runs before every integration)."""
+    c = q.tolist()
+    n = math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2] + c[3] * c[3])
+    if n == 0.0:
+        raise ValueError("cannot normalise a zero or non-finite quaternion")
+    return q / n
 
 
 def integrate_attitude(body: dynamics.RigidBody, env, t0, q0, w0, theta, t1, *, sensitivities=True,
@@ -121,33 +141,36 @@ def integrate_attitude(body: dynamics.RigidBody, env, t0, q0, w0, theta, t1, *, 
     theta = np.asarray(theta, float)
     if q0.shape != (4,) or w0.shape != (3,) or theta.shape != (dynamics.N_PARAM,):
         raise ValueError(f"q0, ω0, θ must have 4, 3 and {dynamics.N_PARAM} components")
-    if not (np.all(np.isfinite(q0)) and np.all(np.isfinite(w0)) and np.all(np.isfinite(theta))):
+    if not (np.isfinite(q0).all() and np.isfinite(w0).all() and np.isfinite(theta).all()):
         raise ValueError(f"non-finite initial state or parameters: q0={q0}, ω0={w0}, θ={theta}")
-    if np.linalg.norm(w0) > max_rate:
-        w_abs = float(np.linalg.norm(w0))
+    w_abs = float(np.linalg.norm(w0))
+    if w_abs > max_rate:
         raise ValueError(f"non-physical initial rate |ω0| = {w_abs:.3g} rad/s ({np.rad2deg(w_abs):.3g} °/s), "
                          f"above {max_rate:g} rad/s")
     if not np.isfinite(t1 - t0) or t1 == t0:
         raise ValueError(f"bad integration interval {t0}…{t1}")
     if env is not None:
         env.check_span(t0, t1)
-    q0 = quat.normalize(q0)
-    y0 = np.concatenate([q0, w0])
+    q0 = _unit(q0)
     n = dynamics.N_STATE
-    atol = np.concatenate([np.full(4, atol_q), np.full(3, atol_w)])
-    cols = np.arange(N_Z) if columns is None else np.flatnonzero(np.isin(np.arange(N_Z), np.arange(N_Z)[columns]))
-    if sensitivities:
-        nc = len(cols)
-        th_cols = cols[cols >= 6] - 6  # θ columns carried, as indices into ∂f/∂θ
-        th_pos = np.flatnonzero(cols >= 6)
-        y0 = np.concatenate([y0, initial_sensitivity(q0)[:, cols].ravel()])
-        atol = np.concatenate([atol, np.full(n * nc, atol_s)])
+    if columns is None:
+        cols = np.arange(N_Z)
+    elif np.asarray(columns).dtype == bool and np.shape(columns) == (N_Z,):  # a mask: the common case, without isin
+        cols = np.flatnonzero(columns)
+    else:
+        cols = np.flatnonzero(np.isin(np.arange(N_Z), np.arange(N_Z)[columns]))
+    nc = len(cols) if sensitivities else 0
+    # y0 = (q0, ω0, S(t0) of the carried columns), atol per component
+    y0 = np.concatenate([q0, w0, initial_sensitivity(q0)[:, cols].ravel()] if sensitivities else [q0, w0])
+    atol = np.repeat([atol_q, atol_w, atol_s], [4, 3, n * nc])
     epoch = epoch if epoch is not None else getattr(env, "epoch", None)
     spline = dop853.spline_arrays(env) if env is not None else None
     if method == "dop853" and (env is None or spline is not None):
         return _integrate_compiled(body, env, spline, float(t0), float(t1), y0, theta, rtol, atol, max_step,
                                    max_nfev, cols if sensitivities else None, epoch, None if columns is None else cols)
     if sensitivities:
+        th_cols = cols[cols >= 6] - 6  # θ columns carried, as indices into ∂f/∂θ
+        th_pos = np.flatnonzero(cols >= 6)
 
         def fun(t, y):
             f, a, b = dynamics.rhs(t, y[:n], theta, body, env, jacobian=True)
@@ -179,6 +202,8 @@ def integrate_attitude(body: dynamics.RigidBody, env, t0, q0, w0, theta, t1, *, 
 
 
 _NO_SPLINE = (np.zeros(2), np.zeros((4, 1, 10)))  # placeholders when no torque needs the environment
+_RTOL_FLOOR = 100 * np.finfo(float).eps  # scipy's validate_tol: a smaller rtol is raised to it
+_NFEV_LIMIT = np.iinfo(np.int64).max // 2
 
 
 def _integrate_compiled(body, env, spline, t0, t1, y0, theta, rtol, atol, max_step, max_nfev, cols, epoch,
@@ -192,9 +217,8 @@ def _integrate_compiled(body, env, spline, t0, t1, y0, theta, rtol, atol, max_st
         nc = len(cols)
         th_cols = (cols[cols >= 6] - 6).astype(np.int64)
         th_pos = np.flatnonzero(cols >= 6).astype(np.int64)
-    # as scipy's validate_tol: rtol below 100 ε is raised to it
-    rtol = max(float(rtol), 100 * np.finfo(float).eps)
-    cap = int(min(max_nfev, np.iinfo(np.int64).max // 2))
+    rtol = max(float(rtol), _RTOL_FLOOR)
+    cap = int(min(max_nfev, _NFEV_LIMIT))
     status, n_steps, ts, y_old, coeffs, nfev, t_at, w_at = dop853.integrate(
         t0, t1, np.ascontiguousarray(y0, dtype=float), rtol, np.ascontiguousarray(atol, dtype=float), float(max_step),
         cap, np.ascontiguousarray(theta, dtype=float), body.inertia_kgm2, float(body.gm), flags, sx, sc, nc, th_cols,

@@ -457,6 +457,29 @@ def _small():
     return rng.standard_normal(n), np.eye(n), affine(well_conditioned(rng, n)), affine(rng.standard_normal((m, n))), m
 
 
+def test_factorisation_helpers():
+    """The LAPACK-direct factorisations: A^{-T} b from the LU factors with row interchanges (pivots
+    composed into one permutation), the lower Cholesky factor with its upper triangle zero, and an
+    indefinite or singular matrix reported by name."""
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 5, 27):
+        A = rng.standard_normal((n, n))
+        A[0] *= 1e-3  # a small leading row: partial pivoting must interchange
+        B = rng.standard_normal((n, 4))
+        np.testing.assert_allclose(inf._lu_solve_transposed(inf._lu(A, "A", None), B), np.linalg.solve(A.T, B), rtol=1e-9,
+                                   atol=1e-9)
+        np.testing.assert_allclose(inf._lu_solve_transposed(inf._lu(A, "A", None), B[:, 0]), np.linalg.solve(A.T, B[:, 0]),
+                                   rtol=1e-9, atol=1e-9)
+        M = A @ A.T + n * np.eye(n)
+        R = inf._chol(M, "M")
+        assert np.all(np.triu(R, 1) == 0.0)
+        np.testing.assert_allclose(R @ R.T, M, rtol=1e-13, atol=1e-13 * np.abs(M).max())
+    with pytest.raises(inf.FilterError, match=r"step 4: M is not symmetric positive definite \(its leading minor of order 2"):
+        inf._chol(np.diag([1.0, -1.0, 1.0]), "M", 4)
+    with pytest.raises(inf.FilterError, match="singular"):
+        inf._lu(np.array([[1.0, 2.0], [2.0, 4.0]]), "A", None)
+
+
 def test_non_spd_matrices_raise_filter_error():
     x, info, F, G, m = _small()
     indefinite = np.diag([1.0, -1.0, 1.0])

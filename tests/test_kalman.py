@@ -183,3 +183,73 @@ def test_a_diverging_run_is_flagged_and_restarted(foton_orbit):
     qt, _ = kicked.state(run.t_nodes[-3:])
     assert np.rad2deg(quat.angle_between(q_ref[-3:], quat.normalize(qt))).max() < 0.2  # back on the track
     assert any("restarted" in m for m in run.messages)
+
+
+def test_chart_helpers_are_the_quaternion_module():
+    """The filter's plain-float rotation-vector chart (its hot path) computes recon.quaternion's
+    formulas: exp about a reference, log about a reference, normalisation and the right Jacobians,
+    also at δφ = 0 and in the small-angle branches."""
+    rng = np.random.default_rng(4)
+    for k in range(400):
+        q_ref, q = quat.normalize(rng.normal(size=4)), quat.normalize(rng.normal(size=4))
+        phi = rng.normal(size=3) * 10.0 ** rng.uniform(-10.0, 0.4) if k % 10 else np.zeros(3)
+        np.testing.assert_allclose(kalman._exp_about(q_ref, phi),
+                                   quat.normalize(quat.multiply(q_ref, quat.from_rotation_vector(phi))), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(kalman._log_about(q_ref, q), quat.to_rotation_vector(quat.multiply(quat.conjugate(q_ref), q)),
+                                   rtol=0, atol=4e-15)
+        np.testing.assert_allclose(kalman._normalized(3.0 * q), quat.normalize(3.0 * q), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(kalman._right_jacobian(phi), quat.right_jacobian(phi), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(kalman._right_jacobian_inverse(phi), quat.right_jacobian_inverse(phi), rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="normalise"):
+        kalman._normalized(np.zeros(4))
+
+
+def test_chi2_quantile_is_scipys():
+    for dof in (1, 7, 150, 4500, 12345):
+        assert kalman._chi2_quantile(0.999, dof) == pytest.approx(chi2.ppf(0.999, dof), rel=1e-14)
+
+
+def test_filter_model_jacobians_against_finite_differences(perfect):
+    """F_n (``transition``) and G̃_n = G_n ∘ F_n (``composed``, the samples of the step and the state at
+    its end from one integration) against 4th-order central differences, at a state off its reference
+    (δφ ≠ 0, so the right Jacobians enter at both ends); ``composed`` equals G_n and F_n evaluated
+    apart, and a solution carrying all 18 z columns gives the same ∂(q, ω)/∂x."""
+    rng = np.random.default_rng(11)
+    seg = _segment(perfect, perfect.measurements(rng))
+    est, layout = _user_prior(perfect, seg, rng)
+    afm = kalman.AttitudeFilterModel(DynamicModel.from_params(seg.params), perfect.env, layout, rtol=1e-12)
+    x = est.x.copy()
+    x[layout.attitude] = [2e-3, -1e-3, 3e-3]
+    t_a, t_b = 400.0, 600.0
+    samples = afm.step_samples(seg.meas.t_s, kalman._step_data(seg, t_a, t_b)[0])
+    q_out = kalman._normalized(afm.integrate(x, est.q_ref, t_a, t_b, sensitivities=False).state(t_b)[0])
+    q_out = kalman._exp_about(q_out, [1e-3, 2e-3, -1e-3])  # the end reference a little off the motion's end
+    g, u, fx, a = afm.composed(x, est.q_ref, t_a, t_b, samples, q_out)
+    g1, u1, sol = afm.measurement_model(x, est.q_ref, t_a, t_b, samples)
+    fx1, a1 = afm.transition(x, est.q_ref, t_a, t_b, q_out, sol=sol)
+    for ours, apart in ((g, g1), (u, u1), (fx, fx1), (a, a1)):
+        np.testing.assert_allclose(ours, apart, rtol=1e-13, atol=1e-13 * np.abs(apart).max())
+
+    def value(xx):
+        gg, _, ff, _ = afm.composed(xx, est.q_ref, t_a, t_b, samples, q_out)
+        return np.concatenate([gg, ff])
+
+    jac = np.vstack([u, a])
+    # θ steps of 1 %: the aerodynamic torque is so small that a smaller step sees the integration noise
+    steps = np.concatenate([[1e-4] * 3, [1e-6] * 3, 1e-2 * np.maximum(np.abs(x[layout.theta]), 1e-2),
+                            [1.0] * (3 * layout.n_sensors)])
+    worst = 0.0
+    for j, h in enumerate(steps):
+        e = np.zeros(layout.dim)
+        e[j] = h
+        fd = (8 * (value(x + e) - value(x - e)) - (value(x + 2 * e) - value(x - 2 * e))) / (12 * h)
+        worst = max(worst, np.abs(fd - jac[:, j]).max() / np.abs(jac[:, j]).max())
+    print(f"\nfilter model Jacobians vs finite differences: worst relative error {worst:.1e}")
+    assert worst <= 1e-6
+    from recon import integrate
+
+    full = integrate.integrate_attitude(afm.model.body, perfect.env, t_a, afm.start(x, est.q_ref), x[layout.omega],
+                                        afm.theta_full(x), t_b, rtol=1e-12)
+    ts = samples.t
+    s_full, s_ours = afm._state_columns(full, ts, x), afm._state_columns(sol, ts, x)
+    assert np.abs(s_full - s_ours).max() <= 1e-8 * np.abs(s_ours).max()

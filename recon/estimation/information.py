@@ -66,14 +66,13 @@ Matrices that must be symmetric positive definite are factorised by Cholesky; wh
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
 
 import numpy as np
-from scipy.linalg import LinAlgWarning, blas, cho_factor, lu_factor
+from scipy.linalg import blas, lapack
 
 __all__ = [
     "FilterError",
@@ -125,14 +124,18 @@ def _sym(M: np.ndarray) -> np.ndarray:
 
 
 def _chol(M: np.ndarray, name: str, step: Any = None) -> np.ndarray:
-    """Lower Cholesky factor R of the symmetric matrix M = R Rᵀ, or :class:`FilterError`."""
-    if not np.all(np.isfinite(M)):
+    """Lower Cholesky factor R of the symmetric matrix M = R Rᵀ, or :class:`FilterError`.
+
+    LAPACK potrf itself (what scipy's ``cho_factor`` calls, the upper triangle zeroed): the
+    wrapper's checks cost more than the factorisation of the filter's 27 × 27 matrices.
+    """
+    if not np.isfinite(M).all():
         raise FilterError(f"{_where(step)}{name} has non-finite entries", step=step, matrix=name)
-    try:
-        c, _ = cho_factor(M, lower=True, check_finite=False)
-    except np.linalg.LinAlgError as exc:
-        raise FilterError(f"{_where(step)}{name} is not symmetric positive definite ({exc})", step=step, matrix=name) from exc
-    return np.tril(c)
+    c, info = lapack.dpotrf(M, lower=1, clean=1)
+    if info != 0:
+        why = f"its leading minor of order {info} is not positive" if info > 0 else f"LAPACK potrf info {info}"
+        raise FilterError(f"{_where(step)}{name} is not symmetric positive definite ({why})", step=step, matrix=name)
+    return c
 
 
 def _check_symmetric(M: np.ndarray, name: str, step: Any) -> np.ndarray:
@@ -173,7 +176,7 @@ def _vector(v: Any, name: str, step: Any, size: int | None = None) -> np.ndarray
         raise ValueError(f"{_where(step)}{name} must be a 1-D array, got shape {a.shape}")
     if size is not None and a.shape[0] != size:
         raise ValueError(f"{_where(step)}{name} must have length {size}, got {a.shape[0]}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f"{_where(step)}{name} has non-finite entries")
     return a
 
@@ -190,7 +193,7 @@ def _call_model(fun: Model, x: np.ndarray, m: int, name: str, step: Any) -> tupl
         raise ValueError(f"{_where(step)}{name}(x) returned a value of shape {val.shape}, expected ({m},)")
     if jac.shape != (m, n):
         raise ValueError(f"{_where(step)}{name}(x) returned a Jacobian of shape {jac.shape}, expected ({m}, {n})")
-    if not (np.all(np.isfinite(val)) and np.all(np.isfinite(jac))):
+    if not (np.isfinite(val).all() and np.isfinite(jac).all()):
         raise FilterError(f"{_where(step)}{name}(x) is not finite at x = {x}", step=step, matrix=name)
     return val, jac
 
@@ -209,7 +212,7 @@ class _Noise:
         if a.ndim == 1:
             if a.shape != (m,):
                 raise ValueError(f"{_where(step)}{name} given as variances must have length {m}, got {a.shape[0]}")
-            if not np.all(np.isfinite(a) & (a > 0)):
+            if not (np.isfinite(a) & (a > 0)).all():
                 raise FilterError(
                     f"{_where(step)}{name} is not symmetric positive definite (variances must be finite and > 0)",
                     step=step,
@@ -610,10 +613,9 @@ def _prior(x_hat: Any, info_hat: Any, step: Any) -> Gaussian:
 
 
 def _lu(A: np.ndarray, name: str, step: Any) -> tuple[np.ndarray, np.ndarray]:
-    """LU factors (LAPACK getrf) of the square Jacobian A, or :class:`FilterError` when it is singular."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", LinAlgWarning)
-        lu, piv = lu_factor(A, check_finite=False)
+    """LU factors (LAPACK getrf, as scipy's ``lu_factor``) of the square Jacobian A, or
+    :class:`FilterError` when it is singular."""
+    lu, piv, _ = lapack.dgetrf(A)  # an exactly singular U (info > 0) is caught by the test below
     d = np.abs(np.diag(lu))
     if d.size and (d.min() == 0.0 or d.min() <= np.finfo(float).eps * d.max() * A.shape[0]):
         raise FilterError(f"{_where(step)}{name} is singular", step=step, matrix=name)
@@ -625,11 +627,11 @@ def _lu_solve_transposed(lu: tuple[np.ndarray, np.ndarray], b: np.ndarray) -> np
     LU, piv = lu
     # Uᵀ Y = b,  Lᵀ X = Y,  A^{-T} b = P X
     X = _tri_solve(LU, _tri_solve(LU, b, lower=False, trans=True), lower=True, trans=True, unit=True)
-    for i in range(len(piv) - 1, -1, -1):
-        j = piv[i]
-        if j != i:
-            X[[i, j]] = X[[j, i]]
-    return X
+    # P as one row permutation: the interchanges i ↔ piv[i], applied last to first, composed on indices
+    order = list(range(len(piv)))
+    for i, j in reversed(list(enumerate(piv.tolist()))):
+        order[i], order[j] = order[j], order[i]
+    return X[order]
 
 
 def predict(x_hat: Any, info_hat: Any, F: Model, L: Any, *, step: Any = None) -> Prediction:

@@ -55,21 +55,21 @@ solution on the next interval (:func:`initial_estimate` at that time).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
 from .. import dynamics
-from .. import quaternion as quat
 from ..integrate import N_Z, Z_ATTITUDE, Z_OMEGA, integrate_attitude
 from . import information as inf
 from .lsq_dynamic import DynamicModel, InitialState, fit_interval, screened_first_stage
 from .progress import Progress
-from .sensors import field_in_sensors
 from .status import Status
 
-__all__ = ["FilterLayout", "AttitudeFilterModel", "FilterRun", "initial_estimate", "run_filter", "run_smoother", "next_f1_node",
-           "tune_process_noise"]
+__all__ = ["FilterLayout", "StepSamples", "AttitudeFilterModel", "FilterRun", "initial_estimate", "run_filter", "run_smoother",
+           "next_f1_node", "tune_process_noise"]
 
 F1_MIN_STEP_S, F1_MAX_STEP_S = 50.0, 100.0
 #: Gauss–Newton stops when the step is below 0.01 σ in the metric of the cost's Hessian (as the batch LSQ's step_tol)
@@ -88,26 +88,27 @@ class FilterLayout:
         """The layout for a dynamic model: the θ it estimates, its sensors."""
         return cls(np.flatnonzero(model.free[6:]), tuple(model.sensors.sensors))
 
-    @property
+    # cached: read at every evaluation of F_n and G_n
+    @cached_property
     def n_theta(self) -> int:
         return len(self.theta_index)
 
-    @property
+    @cached_property
     def n_sensors(self) -> int:
         return len(self.sensors)
 
-    @property
+    @cached_property
     def dim(self) -> int:
         return 6 + self.n_theta + 3 * self.n_sensors
 
     attitude = slice(0, 3)
     omega = slice(3, 6)
 
-    @property
+    @cached_property
     def theta(self) -> slice:
         return slice(6, 6 + self.n_theta)
 
-    @property
+    @cached_property
     def bias(self) -> slice:
         return slice(6 + self.n_theta, self.dim)
 
@@ -127,6 +128,22 @@ class FilterLayout:
         return free
 
 
+@dataclass(frozen=True)
+class StepSamples:
+    """The samples of one step (t_{n-1}, t_n] as G_n needs them, fixed over the step's Gauss–Newton
+    iterations and so evaluated once (:meth:`AttitudeFilterModel.step_samples`): the distinct sample
+    times ``t`` (u,) and the model field H(t) ``field_nT`` (u, 3) [nT, Greenwich axes] there; for
+    each of the k samples its time ``at`` (k,) (an index into ``t``), its sensor ``sensor`` (k,) and
+    M_sᵀ ``mount_t`` (k, 3, 3) of that sensor. The sensors read at the same times: the motion and
+    R(q)ᵀ H are evaluated once per time, not once per sensor."""
+
+    t: np.ndarray
+    field_nT: np.ndarray
+    at: np.ndarray
+    sensor: np.ndarray
+    mount_t: np.ndarray
+
+
 @dataclass
 class AttitudeFilterModel:
     """F_n and G_n of the attitude filter over one environment (the whole segment)."""
@@ -136,6 +153,11 @@ class AttitudeFilterModel:
     layout: FilterLayout
     rtol: float = 1e-10
 
+    def __post_init__(self):
+        # the z columns the state carries, the same for every integration of the run
+        self._z_mask = self.layout.z_columns()
+        self._z_index = np.flatnonzero(self._z_mask)
+
     # ------------------------------------------------------------------ state ↔ motion
     def theta_full(self, x) -> np.ndarray:
         th = self.model.theta_prior.copy()
@@ -144,60 +166,96 @@ class AttitudeFilterModel:
 
     def start(self, x, q_ref) -> np.ndarray:
         """q = q_ref ⊗ exp(δφ/2) of a state."""
-        return quat.normalize(quat.multiply(q_ref, quat.from_rotation_vector(x[self.layout.attitude])))
+        return _exp_about(q_ref, x[self.layout.attitude])
 
     def integrate(self, x, q_ref, t_a, t_b, sensitivities=True):
         """Motion from state x at t_a (attitude about q_ref) to t_b, with ∂(q, ω)/∂(z columns)."""
         return integrate_attitude(self.model.body, self.env, t_a, self.start(x, q_ref), x[self.layout.omega], self.theta_full(x),
-                                  t_b, sensitivities=sensitivities, rtol=self.rtol, columns=self.layout.z_columns())
+                                  t_b, sensitivities=sensitivities, rtol=self.rtol, columns=self._z_mask)
+
+    def _motion(self, sol, t, x_start):
+        """(q (…, 4), ω (…, 3), ∂(q, ω)/∂x_start (…, 7, dim)) at times t from one evaluation of the dense
+        output: the z sensitivities with δφ through J_r(δφ), the biases zero."""
+        lay = self.layout
+        q, w, s = sol.state_sensitivity(t)  # s: the integrated z columns, (…, 7, 6 + nθ) from self.integrate
+        cols = np.arange(N_Z) if sol.columns is None else sol.columns
+        if not np.array_equal(cols, self._z_index):  # a solution integrated with other columns than the state's
+            s = sol.sensitivity(t)[..., self._z_mask]
+        out = np.zeros(s.shape[:-1] + (lay.dim,))
+        dphi = x_start[lay.attitude]
+        # J_r(0) = I exactly: a start on its reference (every prediction) needs no product
+        out[..., :, lay.attitude] = s[..., :, Z_ATTITUDE] @ _right_jacobian(dphi) if dphi.any() else s[..., :, Z_ATTITUDE]
+        out[..., :, Z_OMEGA.start:lay.theta.stop] = s[..., :, Z_OMEGA.start:]  # ω0 and θ: the state's own components
+        return q, w, out
 
     def _state_columns(self, sol, t, x_start):
         """∂(q, ω)(t)/∂x_start (…, 7, dim): the z sensitivities with δφ through J_r(δφ), biases zero."""
-        lay = self.layout
-        s = sol.sensitivity(t)[..., self.layout.z_columns()]  # (…, 7, 6 + nθ)
-        out = np.zeros(s.shape[:-1] + (lay.dim,))
-        out[..., :, lay.attitude] = s[..., :, Z_ATTITUDE] @ quat.right_jacobian(x_start[lay.attitude])
-        out[..., :, lay.omega] = s[..., :, Z_OMEGA]
-        out[..., :, lay.theta] = s[..., :, 6:]
-        return out
+        return self._motion(sol, t, x_start)[2]
 
     # ------------------------------------------------------------------ F_n
     def transition(self, x, q_ref_in, t_a, t_b, q_ref_out, sol=None):
         """(F_n(x), A_n) with the end attitude about ``q_ref_out``; ``sol`` reuses an integration."""
-        lay = self.layout
         sol = self.integrate(x, q_ref_in, t_a, t_b) if sol is None else sol
-        q, w = sol.state(t_b)
-        q = quat.normalize(q)
-        dphi = quat.to_rotation_vector(quat.multiply(quat.conjugate(q_ref_out), q))
-        s = self._state_columns(sol, t_b, x)
+        q, w, s = self._motion(sol, t_b, x)
+        return self._end_state(x, q, w, s, q_ref_out)
+
+    def _end_state(self, x, q, w, s, q_ref_out):
+        """(F_n(x), A_n) from the motion at t_n: q, ω and ∂(q, ω)/∂x (7, dim); attitude about ``q_ref_out``."""
+        lay = self.layout
+        q = _normalized(q)
+        dphi = _log_about(q_ref_out, q)
         a = np.zeros((lay.dim, lay.dim))
         # δφ_n = J_r(δφ_n)⁻¹ · 2 Ξ(q)ᵀ δq
-        a[lay.attitude] = quat.right_jacobian_inverse(dphi) @ (2.0 * dynamics.xi(q).T @ s[0:4])
+        a[lay.attitude] = _right_jacobian_inverse(dphi) @ (2.0 * dynamics.xi(q).T @ s[0:4])
         a[lay.omega] = s[4:7]
-        a[lay.theta, lay.theta] = np.eye(lay.n_theta)
-        a[lay.bias, lay.bias] = np.eye(3 * lay.n_sensors)
+        # θ and the biases are constant on the step
+        k = np.arange(lay.theta.start, lay.dim)
+        a[k, k] = 1.0
         x_out = x.copy()
         x_out[lay.attitude], x_out[lay.omega] = dphi, w
         return x_out, a
 
     # ------------------------------------------------------------------ G_n
-    def measurement_model(self, x, q_ref, t_from, t_to, t_samples, pairs):
-        """(ĥ + b (m,), ∂/∂x (m, dim)) at the samples ``pairs`` = (time index, sensor index) of
-        ``t_samples``, integrating from the state x at t_from (attitude about q_ref) to t_to."""
-        lay = self.layout
-        sol = self.integrate(x, q_ref, t_from, t_to)
+    def step_samples(self, t_samples, pairs) -> StepSamples:
+        """The :class:`StepSamples` of ``pairs`` = (time index, sensor index) into ``t_samples``."""
         ti, si = pairs
-        t = t_samples[ti]
-        q, _ = sol.state(t)
-        b_g = self.env.at(t)[3]
-        h, dh_dq = field_in_sensors(self.model.sensors, q, b_g, jacobian=True)  # (k, s, 3), (k, s, 3, 4)
-        s = self._state_columns(sol, t, x)  # (k, 7, dim)
-        k = np.arange(len(t))
-        g = h[k, si] + x[lay.bias].reshape(lay.n_sensors, 3)[si]
-        jac = np.einsum("kij,kjd->kid", dh_dq[k, si], s[:, 0:4, :])
-        for a in range(3):
-            jac[k, a, lay.bias.start + 3 * si + a] = 1.0
-        return g.reshape(-1), jac.reshape(-1, lay.dim), sol
+        times, at = np.unique(ti, return_inverse=True)
+        t = t_samples[times]
+        return StepSamples(t, self.env.at(t)[3], at, si, np.swapaxes(self.model.sensors.mounts[si], -1, -2))
+
+    def _measurement(self, x, q, s, samples: StepSamples):
+        """(ĥ + b (m,), ∂/∂x (m, dim)) from the motion at the sample times: q (u, 4), ∂(q, ω)/∂x (u, 7, dim)."""
+        lay = self.layout
+        nz = lay.theta.stop  # δφ, ω, θ: the columns of ∂q/∂x that are not zero
+        # body field R(q)ᵀ H and its derivative ∂(R(q)ᵀ H)/∂q · ∂q/∂x, once per time
+        b = dynamics.to_body(q, samples.field_nT)
+        db_dx = dynamics.to_body_jacobian(q, samples.field_nT) @ s[:, 0:4, :nz]
+        # ĥ_s = M_sᵀ R(q)ᵀ H in each sample's own sensor, and its Jacobian
+        h = np.einsum("kij,kj->ki", samples.mount_t, b[samples.at])
+        g = h + x[lay.bias].reshape(lay.n_sensors, 3)[samples.sensor]
+        k = len(samples.at)
+        jac = np.zeros((k, 3, lay.dim))
+        jac[:, :, :nz] = samples.mount_t @ db_dx[samples.at]
+        # ∂(ĥ + b_s)/∂b_s = I
+        axis = np.arange(3)
+        jac[np.arange(k)[:, None], axis, lay.bias.start + 3 * samples.sensor[:, None] + axis] = 1.0
+        return g.reshape(-1), jac.reshape(-1, lay.dim)
+
+    def measurement_model(self, x, q_ref, t_from, t_to, samples: StepSamples, sol=None):
+        """(ĥ + b (m,), ∂/∂x (m, dim), the integration) at the step's ``samples``, integrating from
+        the state x at t_from (attitude about q_ref) to t_to; ``sol`` reuses that integration."""
+        sol = self.integrate(x, q_ref, t_from, t_to) if sol is None else sol
+        q, _, s = self._motion(sol, samples.t, x)
+        g, jac = self._measurement(x, q, s, samples)
+        return g, jac, sol
+
+    def composed(self, x, q_ref, t_a, t_b, samples: StepSamples, q_ref_out, sol=None):
+        """(G̃_n(x), U, F_n(x), A_n) of f2, G̃_n = G_n ∘ F_n: the samples of the step and the state
+        at t_b from one forward integration from x at t_a and one evaluation of its dense output."""
+        sol = self.integrate(x, q_ref, t_a, t_b) if sol is None else sol
+        q, w, s = self._motion(sol, np.append(samples.t, t_b), x)
+        g, jac = self._measurement(x, q[:-1], s[:-1], samples)
+        return (g, jac) + self._end_state(x, q[-1], w[-1], s[-1], q_ref_out)
 
     # ------------------------------------------------------------------ re-centring
     def recentre(self, x, info, q_ref):
@@ -206,24 +264,108 @@ class AttitudeFilterModel:
         lay = self.layout
         dphi = x[lay.attitude].copy()
         j = np.eye(lay.dim)
-        j[lay.attitude, lay.attitude] = quat.right_jacobian(dphi)
-        # P ← J P Jᵀ  ⇔  P⁻¹ ← J⁻ᵀ P⁻¹ J⁻¹
-        j_inv = np.linalg.inv(j)
+        j[lay.attitude, lay.attitude] = _right_jacobian(dphi)
+        # P ← J P Jᵀ  ⇔  P⁻¹ ← J⁻ᵀ P⁻¹ J⁻¹;  J is the identity outside its attitude block
+        j_inv = _inverse_attitude_block(j, lay)
         x_new = x.copy()
         x_new[lay.attitude] = 0.0
         return x_new, j_inv.T @ info @ j_inv, self.start(x, q_ref), j
 
 
+def _inverse_attitude_block(j, layout: FilterLayout):
+    """J⁻¹ of a chart-change Jacobian, the identity but for its 3 × 3 attitude block."""
+    j_inv = np.eye(layout.dim)
+    j_inv[layout.attitude, layout.attitude] = np.linalg.inv(j[layout.attitude, layout.attitude])
+    return j_inv
+
+
 def chart_change(layout: FilterLayout, x, q_ref_old, q_ref_new):
     """x expressed about another reference, and the Jacobian of the change (attitude block
     J_r(δφ_new)⁻¹ J_r(δφ_old))."""
-    q = quat.multiply(q_ref_old, quat.from_rotation_vector(x[layout.attitude]))
-    dphi_new = quat.to_rotation_vector(quat.multiply(quat.conjugate(q_ref_new), q))
+    dphi_new = _log_about(q_ref_new, _exp_about(q_ref_old, x[layout.attitude]))
     j = np.eye(layout.dim)
-    j[layout.attitude, layout.attitude] = quat.right_jacobian_inverse(dphi_new) @ quat.right_jacobian(x[layout.attitude])
+    j[layout.attitude, layout.attitude] = _right_jacobian_inverse(dphi_new) @ _right_jacobian(x[layout.attitude])
     x_new = x.copy()
     x_new[layout.attitude] = dphi_new
     return x_new, j
+
+
+# ---------------------------------------------------------------------------------------------
+# the rotation-vector chart of one quaternion, in plain floats
+# ---------------------------------------------------------------------------------------------
+# These are the formulas of recon.quaternion (from_rotation_vector, multiply, conjugate, normalize,
+# to_rotation_vector, right_jacobian, right_jacobian_inverse) for a single quaternion or rotation
+# vector: the filter evaluates them several times per Gauss–Newton point, and on 4-vectors numpy's
+# per-call overhead is twenty times the arithmetic (tests/test_kalman.py compares them).
+
+
+def _hamilton(p, q):
+    """p ⊗ q of two quaternions given as 4 floats each (quat.multiply)."""
+    p0, p1, p2, p3 = p
+    q0, q1, q2, q3 = q
+    return (p0 * q0 - p1 * q1 - p2 * q2 - p3 * q3, p0 * q1 + p1 * q0 + p2 * q3 - p3 * q2,
+            p0 * q2 - p1 * q3 + p2 * q0 + p3 * q1, p0 * q3 + p1 * q2 - p2 * q1 + p3 * q0)
+
+
+def _unit(q):
+    """q / |q| as floats (quat.normalize); ValueError on a zero or non-finite quaternion."""
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if not (math.isfinite(n) and n > 0.0):
+        raise ValueError("cannot normalise a zero or non-finite quaternion")
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+
+
+def _normalized(q) -> np.ndarray:
+    """The unit quaternion q / |q| of one quaternion (quat.normalize)."""
+    return np.array(_unit(np.asarray(q, float).tolist()))
+
+
+def _exp_about(q_ref, dphi) -> np.ndarray:
+    """The unit quaternion q_ref ⊗ exp(δφ/2) of a rotation vector δφ [rad] about q_ref."""
+    d1, d2, d3 = np.asarray(dphi, float).tolist()
+    ang = math.sqrt(d1 * d1 + d2 * d2 + d3 * d3)
+    half = 0.5 * ang
+    # sin(x)/x series near zero keeps the map smooth at the identity (as quat.from_rotation_vector)
+    k = math.sin(half) / ang if ang > 1e-8 else 0.5 - ang**2 / 48.0
+    return np.array(_unit(_hamilton(np.asarray(q_ref, float).tolist(), (math.cos(half), k * d1, k * d2, k * d3))))
+
+
+def _log_about(q_ref, q) -> np.ndarray:
+    """δφ = 2 log(q_refᵀ ⊗ q) [rad], |δφ| ≤ π: the rotation vector of a unit quaternion q about q_ref."""
+    r0, r1, r2, r3 = np.asarray(q_ref, float).tolist()
+    d = _hamilton((r0, -r1, -r2, -r3), np.asarray(q, float).tolist())
+    if d[0] < 0:  # the shorter of the two rotations (quat.standardize)
+        d = (-d[0], -d[1], -d[2], -d[3])
+    s = math.sqrt(d[1] * d[1] + d[2] * d[2] + d[3] * d[3])
+    k = 2.0 * math.atan2(s, d[0]) / s if s > 1e-12 else 2.0
+    return np.array([k * d[1], k * d[2], k * d[3]])
+
+
+def _skew_terms(phi):
+    """(θ², [φ]×, [φ]×² = φφᵀ − θ² I) of a rotation vector, as a float and nested lists."""
+    a, b, c = np.asarray(phi, float).tolist()
+    k = [[0.0, -c, b], [c, 0.0, -a], [-b, a, 0.0]]
+    k2 = [[-c * c - b * b, b * a, c * a], [a * b, -c * c - a * a, c * b], [a * c, b * c, -b * b - a * a]]
+    return a * a + b * b + c * c, k, k2
+
+
+def _right_jacobian(phi) -> np.ndarray:
+    """J_r(φ) = I − (1 − cos θ)/θ² [φ]× + (θ − sin θ)/θ³ [φ]×², θ = |φ| (quat.right_jacobian)."""
+    th2, k, k2 = _skew_terms(phi)
+    th = math.sqrt(th2)
+    if th < 1e-6:
+        a, b = 0.5 - th**2 / 24.0, 1.0 / 6.0 - th**2 / 120.0
+    else:
+        a, b = (1.0 - math.cos(th)) / th**2, (th - math.sin(th)) / th**3
+    return np.array([[float(i == j) - a * k[i][j] + b * k2[i][j] for j in range(3)] for i in range(3)])
+
+
+def _right_jacobian_inverse(phi) -> np.ndarray:
+    """J_r(φ)⁻¹ = I + ½ [φ]× + (1/θ² − (1 + cos θ)/(2 θ sin θ)) [φ]×², θ = |φ| < π (quat.right_jacobian_inverse)."""
+    th2, k, k2 = _skew_terms(phi)
+    th = math.sqrt(th2)
+    c = 1.0 / 12.0 + th**2 / 720.0 if th < 1e-6 else 1.0 / th**2 - (1.0 + math.cos(th)) / (2.0 * th * math.sin(th))
+    return np.array([[float(i == j) + 0.5 * k[i][j] + c * k2[i][j] for j in range(3)] for i in range(3)])
 
 
 def process_noise(layout: FilterLayout, settings, dt_s) -> np.ndarray:
@@ -341,11 +483,12 @@ class FilterRun:
         return filter_product(self, **kw)
 
 
-def _step_data(segment, t_a, t_b):
-    """Indices (time, sensor) of the valid samples in (t_a, t_b], and y (m,), K (m,) for them."""
+def _step_data(segment, t_a, t_b, valid=None):
+    """Indices (time, sensor) of the valid samples in (t_a, t_b], and y (m,), K (m,) for them;
+    ``valid`` is ``segment.meas.valid`` when the caller has it already (it is a pass over every sample)."""
     meas = segment.meas
     lo, hi = np.searchsorted(meas.t_s, [t_a, t_b], side="right")
-    valid = meas.valid[lo:hi]
+    valid = (meas.valid if valid is None else valid)[lo:hi]
     ti, si = np.nonzero(valid)
     ti = ti + lo
     y = meas.h_nT[ti, si].reshape(-1)
@@ -362,8 +505,6 @@ def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=N
     ``noise_scale`` multiplies every process-noise density (for :func:`tune_process_noise`);
     ``progress`` True shows a bar (seconds of data done, failed steps), a callable receives the updates.
     """
-    from scipy.stats import chi2
-
     if variant not in ("f1", "f2"):
         raise ValueError(f"variant must be 'f1' or 'f2', got {variant!r}")
     params = segment.params
@@ -386,12 +527,13 @@ def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=N
     t_nodes = [t]
     bar = Progress(progress, int(round(segment.t_last - segment.t_first)), f"kf_{variant}", "s")
     nis_hist = []
-    n_restarts = 0
+    n_restarts = n_failed = 0
+    valid = segment.meas.valid  # once, not per step: it scans every sample of the segment
     while t < segment.t_last - 1e-6:
         t_next = next_f1_node(afm, x, q_ref, t, segment.t_last) if variant == "f1" else min(t + grid_s, segment.t_last)
         restart = False
         status = Status.OK
-        pairs, y, kvar = _step_data(segment, t, t_next)
+        pairs, y, kvar = _step_data(segment, t, t_next, valid)
         try:
             up, q_ref_next = _one_step(afm, variant, x, info, q_ref, t, t_next, segment.meas.t_s, pairs, y, kvar, kset,
                                        reject_sigma, noise_scale)
@@ -406,8 +548,8 @@ def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=N
             nis_sum, dof_sum = sum(a for a, *_ in window), sum(b for _, b, *_ in window)
             n_rej, n_all = sum(w[2] for w in window), sum(w[3] for w in window)
             # a filter that has lost the track rejects its data instead of showing a large NIS: count both
-            diverged = (dof_sum > 0 and nis_sum > chi2.ppf(0.999, dof_sum) and nis_sum > kset.divergence_nis_ratio * dof_sum) \
-                or n_rej > 0.5 * n_all
+            diverged = (dof_sum > 0 and nis_sum > _chi2_quantile(0.999, dof_sum)
+                        and nis_sum > kset.divergence_nis_ratio * dof_sum) or n_rej > 0.5 * n_all
         if up is None or diverged:
             status = Status.DIVERGED if up is not None else status
             if n_restarts >= max_restarts:
@@ -430,13 +572,21 @@ def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=N
         if up.mask is not None and len(up.mask):
             rej = ~up.mask.reshape(-1, 3).all(axis=1)
         run.steps.append(FilterStep(t, t_next, q_ref, q_ref_next, up, pairs, rej, restart, status))
+        n_failed += status != Status.OK
         x, info, q_ref, t = up.x, up.info, q_ref_next, t_next
         t_nodes.append(t)
-        bar.update(int(round(t - segment.t_first)), int(round(segment.t_last - segment.t_first)),
-                   failed=sum(s.status != Status.OK for s in run.steps))
+        bar.update(int(round(t - segment.t_first)), int(round(segment.t_last - segment.t_first)), failed=n_failed)
     bar.close()
     run.t_nodes = np.array(t_nodes)
     return run
+
+
+def _chi2_quantile(p, dof):
+    """The p-quantile of χ²(dof), 2 P⁻¹(dof/2, p) with P the regularised lower incomplete gamma function:
+    the formula of ``scipy.stats.chi2.ppf``, without importing scipy.stats (0.65 s, a sixth of a 16-h run)."""
+    from scipy.special import gammaincinv
+
+    return 2.0 * gammaincinv(dof / 2, p)
 
 
 def _restart_update(afm, new: Estimate0, t_a, t_b):
@@ -457,8 +607,9 @@ def _one_step(afm: AttitudeFilterModel, variant, x, info, q_ref, t_a, t_b, seg_t
     """Predict and update one step, then re-centre; returns (update in the final chart of node n, its reference)."""
     lay = afm.layout
     sol_hat = afm.integrate(x, q_ref, t_a, t_b)
-    q_pred = quat.normalize(sol_hat.state(t_b)[0])
+    q_pred = _normalized(sol_hat.state(t_b)[0])
     cache = {"x": x.copy(), "sol": sol_hat, "final": None}
+    samples = afm.step_samples(seg_t, pairs)  # times, field and mountings: the same at every Gauss–Newton iteration
 
     def transition_to(q_out, final=False):
         def fn(xx):
@@ -475,23 +626,29 @@ def _one_step(afm: AttitudeFilterModel, variant, x, info, q_ref, t_a, t_b, seg_t
     m = len(y)
     if variant == "f1":
         def G(xx):
-            g, jac, _ = afm.measurement_model(xx, q_pred, t_b, t_a, seg_t, pairs)
+            g, jac, _ = afm.measurement_model(xx, q_pred, t_b, t_a, samples)
             return g, jac
         up = inf.update_f1(pred, y if m else None, G if m else None, kvar if m else None, reject_sigma=reject_sigma,
                            step=(t_a, t_b), options=GN_OPTIONS)
     else:
+        at_prior = {}
+
         def composed(xx):
             # G̃_n = G_n ∘ F_n in one forward integration from t_{n-1}: the samples and the state at t_n
-            g, jac, sol = afm.measurement_model(xx, q_ref, t_a, t_b, seg_t, pairs)
-            fx, a = afm.transition(xx, q_ref, t_a, t_b, q_pred, sol=sol)
-            return g, jac, fx, a
+            if not np.array_equal(xx, x):
+                return afm.composed(xx, q_ref, t_a, t_b, samples, q_pred)
+            # x̂_{n-1} is asked for twice (the innovations, the first Gauss–Newton point) and was integrated
+            # for the prediction already: one evaluation, on that integration
+            if not at_prior:
+                at_prior["value"] = afm.composed(xx, q_ref, t_a, t_b, samples, q_pred, sol=sol_hat)
+            return at_prior["value"]
         up = inf.update_f2(None, None, y if m else None, F, None, L, kvar if m else None, prediction=pred,
                            reject_sigma=reject_sigma, step=(t_a, t_b), composed=composed if m else None,
                            options=GN_OPTIONS)
     # re-centre node n on the estimate, and carry the step's prediction into the same chart
     x_new, info_new, q_new, _ = afm.recentre(up.x, up.info, q_pred)
     x_pred_new, jp = chart_change(lay, pred.x, q_pred, q_new)
-    jp_inv = np.linalg.inv(jp)
+    jp_inv = _inverse_attitude_block(jp, lay)
     F_final = transition_to(q_new, final=True)
     f_final, a_final = F_final(x)
     # the smoother needs F_n at x̂_{n-1} again: keep its value, not the dense solution (memory over a whole flight)
