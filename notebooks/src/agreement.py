@@ -61,8 +61,9 @@ if truth is not None:
     r_t = np.stack([np.interp(ts, ts_t, truth.position.values[:, i]) for i in range(3)], axis=1)
     v_t = np.stack([np.interp(ts, ts_t, truth.velocity.values[:, i]) for i in range(3)], axis=1)
     c_true = cfg.simulation.ballistic_m2_kg if cfg.simulation is not None else cfg.aerodynamics.ballistic_m2_kg
-    b_true = microaccel.terms(qt, wt, validation.truth_omega_dot(truth, tt), r_t, v_t, msis.density(r_t, tt), pts, c_true)["total"]
-    truth_accel = xr.DataArray(b_true, dims=("time", "point", "axis"), coords={"time": tt})
+    t_terms = microaccel.terms(qt, wt, validation.truth_omega_dot(truth, tt), r_t, v_t, msis.density(r_t, tt), pts, c_true)
+    truth_accel = xr.DataArray(t_terms["total"], dims=("time", "point", "axis"), coords={"time": tt})
+    truth_gr = xr.DataArray(t_terms["gravity_gradient"] + t_terms["rotation"], dims=("time", "point", "axis"), coords={"time": tt})
 
 
 def accel_rms(a, b):
@@ -93,6 +94,25 @@ for a in products:
 table = pd.concat({"attitude [deg]": np.rad2deg(att), "omega [rad/s]": omg, "microacceleration [m/s2]": acc}, axis=0)
 print(table.map(lambda v: "" if not np.isfinite(v) else (f"{v:.3f}" if abs(v) > 1e-3 else f"{v:.2e}")).to_string())
 io.write_csv(table, resolve(out_dir) / "agreement.csv")
+# %% [markdown]
+# Each method's microaccelerations against the truth: the gravity-gradient + rotational part (what
+# the reconstruction determines), and how often the total lies within its own 3σ on all three axes
+# (`microacceleration_sigma`, with what it holds; a perfect Gaussian σ gives 99.2 %).
+# %%
+if truth is not None:
+    rows = []
+    for m, ma in accel.items():
+        gr = (ma.accel_gravity_gradient + ma.accel_rotation)
+        t_m = ma.time.values
+        err = ma.microacceleration.values - truth_accel.interp(time=t_m).values
+        known = np.all(np.isfinite(err), axis=(1, 2))  # the truth's grid may not reach every time of the method
+        inside = np.all(np.abs(err[known]) <= 3 * ma.microacceleration_sigma.values[known], axis=-1)
+        rows.append({"method": m, "GG+rot error RMS [m/s2]": f"{accel_rms(gr, truth_gr):.2e}",
+                     "total within its 3σ": f"{np.mean(inside):.1%}" if np.isfinite(ma.microacceleration_sigma.values).any()
+                     else "no σ", "σ holds": ma.attrs.get("sigma_terms", "")})
+    vs_truth = pd.DataFrame(rows)
+    print(vs_truth.to_string(index=False))
+    io.write_csv(vs_truth, resolve(out_dir) / "agreement_microaccel_vs_truth.csv", index=False)
 # %%
 fig, ax = plt.subplots(1, 3, figsize=(plots.PAGE_IN, 2.6))
 for k, (lab, df, scale) in enumerate((("attitude RMS difference [deg]", np.rad2deg(att), 1.0),
