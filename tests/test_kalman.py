@@ -3,6 +3,8 @@ of scenarios whose truth model equals the filter model: consistency (NIS, NEES),
 smoother better than the filter, and bad input — a sensor dropping out, a gap of hours, a
 diverging run. The linear case against filterpy is tests/test_information_filter.py."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.stats import chi2
@@ -11,9 +13,10 @@ from recon import quaternion as quat
 from recon.estimation import Measurements, SensorModel, Status, kalman
 from recon.estimation.lsq_dynamic import DynamicModel
 from recon.estimation.segment import Segment
+from recon.estimation.sensors import field_in_sensors
 from recon.params import SatelliteParams
 from tests.conftest import EPOCH
-from tests.test_lsq import BIAS, MOUNTS, THETA_TRUE, Scenario, _cfg
+from tests.test_lsq import BIAS, MOUNTS, SIGMA, THETA_TRUE, Scenario, _cfg
 
 deg = np.pi / 180.0
 #: process noise far below the data's information: the filter model is then the (noise-free) truth model
@@ -22,14 +25,14 @@ QUIET = {"methods": {"kalman": {"process_noise": {k: 1e-12 for k in (
     "torque_Nm_per_sqrt_s", "bias_nT_per_sqrt_s")}}}}
 
 
-def _segment(scenario, meas, **cfg_changes):
-    params = SatelliteParams.from_dict({**_cfg(), **cfg_changes})
+def _segment(scenario, meas, mounting_sigma_deg=0.0, **cfg_changes):
+    params = SatelliteParams.from_dict({**_cfg(mounting_sigma_deg=mounting_sigma_deg), **cfg_changes})
     return Segment(params=params, telemetry=None, epoch=EPOCH, t_first=0.0, t_last=float(scenario.t1),
                    sensors=SensorModel.from_params(params), meas=meas, orbit=None, make_env=lambda a, b: scenario.env)
 
 
 def _true_state(scenario, layout, t, q_ref):
-    """The truth in the filter's coordinates at times t (δφ about q_ref)."""
+    """The truth in the filter's coordinates at times t (δφ about q_ref; mounting states 0)."""
     q, w = scenario.truth.state(t)
     dphi = quat.to_rotation_vector(quat.multiply(quat.conjugate(q_ref), quat.normalize(q)))
     x = np.zeros((len(t), layout.dim))
@@ -40,15 +43,17 @@ def _true_state(scenario, layout, t, q_ref):
 
 
 def _user_prior(scenario, segment, rng, sigma_scale=1.0):
-    """A prior drawn from its own covariance around the truth (a consistent user prior)."""
+    """A prior drawn from its own covariance around the truth (a consistent user prior), without
+    mounting states (the filter adds them with their prior)."""
     model = DynamicModel.from_params(segment.params)
     layout = kalman.FilterLayout.of(model)
+    n = layout.mount.start
     sig = np.concatenate([[0.2 * deg] * 3, [2e-5] * 3, np.full(layout.n_theta, 0.0), [100.0] * (3 * layout.n_sensors)])
     th_sig = {0: 0.3, 3: 0.3, 4: 0.3, 5: 0.3, 9: 5e-6}
     sig[layout.theta] = [th_sig.get(int(i), 0.3) for i in layout.theta_index]
     sig *= sigma_scale
-    x_true = _true_state(scenario, layout, np.array([0.0]), scenario.q0)[0]
-    x0 = x_true + rng.normal(size=layout.dim) * sig
+    x_true = _true_state(scenario, layout, np.array([0.0]), scenario.q0)[0][:n]
+    x0 = x_true + rng.normal(size=n) * sig
     # the prior's attitude is about a reference that is itself wrong: re-express it about its own mean
     q_ref = quat.multiply(scenario.q0, quat.from_rotation_vector(x0[layout.attitude]))
     x0[layout.attitude] = 0.0
@@ -187,8 +192,8 @@ def test_a_diverging_run_is_flagged_and_restarted(foton_orbit):
 
 def test_chart_helpers_are_the_quaternion_module():
     """The filter's plain-float rotation-vector chart (its hot path) computes recon.quaternion's
-    formulas: exp about a reference, log about a reference, normalisation and the right Jacobians,
-    also at δφ = 0 and in the small-angle branches."""
+    formulas: exp about a reference, log about a reference, normalisation, the right Jacobians and
+    the rotation matrix of a rotation vector, also at δφ = 0 and in the small-angle branches."""
     rng = np.random.default_rng(4)
     for k in range(400):
         q_ref, q = quat.normalize(rng.normal(size=4)), quat.normalize(rng.normal(size=4))
@@ -199,6 +204,8 @@ def test_chart_helpers_are_the_quaternion_module():
                                    rtol=0, atol=4e-15)
         np.testing.assert_allclose(kalman._normalized(3.0 * q), quat.normalize(3.0 * q), rtol=0, atol=1e-15)
         np.testing.assert_allclose(kalman._right_jacobian(phi), quat.right_jacobian(phi), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(kalman._rotation_matrix(phi), quat.to_matrix(quat.from_rotation_vector(phi)), rtol=0,
+                                   atol=1e-15)
         np.testing.assert_allclose(kalman._right_jacobian_inverse(phi), quat.right_jacobian_inverse(phi), rtol=0, atol=1e-15)
     with pytest.raises(ValueError, match="normalise"):
         kalman._normalized(np.zeros(4))
@@ -209,17 +216,23 @@ def test_chi2_quantile_is_scipys():
         assert kalman._chi2_quantile(0.999, dof) == pytest.approx(chi2.ppf(0.999, dof), rel=1e-14)
 
 
-def test_filter_model_jacobians_against_finite_differences(perfect):
+@pytest.mark.parametrize("mounting", [False, True], ids=["nominal", "mounting_states"])
+def test_filter_model_jacobians_against_finite_differences(perfect, mounting):
     """F_n (``transition``) and G̃_n = G_n ∘ F_n (``composed``, the samples of the step and the state at
     its end from one integration) against 4th-order central differences, at a state off its reference
-    (δφ ≠ 0, so the right Jacobians enter at both ends); ``composed`` equals G_n and F_n evaluated
-    apart, and a solution carrying all 18 z columns gives the same ∂(q, ω)/∂x."""
+    (δφ ≠ 0, so the right Jacobians enter at both ends) and, with mounting states, off δ = 0 (the exact
+    rotation M_sᵀ R(δ_s)ᵀ b and its right Jacobian: the model equals the sensors turned by R(δ_s), as
+    Scenario.measurements turns them); ``composed`` equals G_n and F_n evaluated apart, and a solution
+    carrying all 18 z columns gives the same ∂(q, ω)/∂x."""
     rng = np.random.default_rng(11)
-    seg = _segment(perfect, perfect.measurements(rng))
+    seg = _segment(perfect, perfect.measurements(rng), mounting_sigma_deg=0.1 if mounting else 0.0)
     est, layout = _user_prior(perfect, seg, rng)
+    est = kalman._with_mounting(est, layout, seg.sensors)
+    assert layout.mounting == mounting and len(est.x) == layout.dim
     afm = kalman.AttitudeFilterModel(DynamicModel.from_params(seg.params), perfect.env, layout, rtol=1e-12)
     x = est.x.copy()
     x[layout.attitude] = [2e-3, -1e-3, 3e-3]
+    x[layout.mount] = 1e-3 * rng.normal(size=layout.mount.stop - layout.mount.start)
     t_a, t_b = 400.0, 600.0
     samples = afm.step_samples(seg.meas.t_s, kalman._step_data(seg, t_a, t_b)[0])
     q_out = kalman._normalized(afm.integrate(x, est.q_ref, t_a, t_b, sensitivities=False).state(t_b)[0])
@@ -229,6 +242,15 @@ def test_filter_model_jacobians_against_finite_differences(perfect):
     fx1, a1 = afm.transition(x, est.q_ref, t_a, t_b, q_out, sol=sol)
     for ours, apart in ((g, g1), (u, u1), (fx, fx1), (a, a1)):
         np.testing.assert_allclose(ours, apart, rtol=1e-13, atol=1e-13 * np.abs(apart).max())
+    # the model reading is the field in the sensors mounted by R(δ_s) M_s, plus the bias
+    q_s, _ = sol.state(samples.t)
+    turned = replace(seg.sensors, mounts=afm.sensor_mounts(x))
+    h = (field_in_sensors(turned, q_s, samples.field_nT)[samples.at, samples.sensor]
+         + x[layout.bias].reshape(-1, 3)[samples.sensor])
+    np.testing.assert_allclose(g1, h.reshape(-1), rtol=0, atol=1e-9 * np.abs(h).max())
+    if mounting:
+        r = quat.to_matrix(quat.from_rotation_vector(x[layout.mount].reshape(-1, 3)))
+        np.testing.assert_allclose(turned.mounts, r @ seg.sensors.mounts, rtol=0, atol=1e-15)
 
     def value(xx):
         gg, _, ff, _ = afm.composed(xx, est.q_ref, t_a, t_b, samples, q_out)
@@ -237,7 +259,7 @@ def test_filter_model_jacobians_against_finite_differences(perfect):
     jac = np.vstack([u, a])
     # θ steps of 1 %: the aerodynamic torque is so small that a smaller step sees the integration noise
     steps = np.concatenate([[1e-4] * 3, [1e-6] * 3, 1e-2 * np.maximum(np.abs(x[layout.theta]), 1e-2),
-                            [1.0] * (3 * layout.n_sensors)])
+                            [1.0] * (3 * layout.n_sensors), [1e-4] * (layout.mount.stop - layout.mount.start)])
     worst = 0.0
     for j, h in enumerate(steps):
         e = np.zeros(layout.dim)
@@ -253,3 +275,126 @@ def test_filter_model_jacobians_against_finite_differences(perfect):
     ts = samples.t
     s_full, s_ours = afm._state_columns(full, ts, x), afm._state_columns(sol, ts, x)
     assert np.abs(s_full - s_ours).max() <= 1e-8 * np.abs(s_ours).max()
+
+
+def _nees_attitude_omega(scenario, run, smoothed, k):
+    """NEES of (δφ, ω) at node k against the truth (e = estimate − truth, in the node's chart)."""
+    x, cov, q_ref = run.node_states(smoothed)
+    k = k % len(x)
+    e = (x[k] - _true_state(scenario, run.afm.layout, run.t_nodes[k:k + 1], q_ref[k])[0])[:6]
+    return e @ np.linalg.solve(cov[k, :6, :6], e)
+
+
+@pytest.fixture(scope="module")
+def mounted(foton_orbit):
+    return Scenario(foton_orbit, duration_s=6000.0, w0_deg_s=(0.3, 0.1, -0.08), seed=21)
+
+
+def test_mounting_states_make_the_filter_and_smoother_consistent(mounted):
+    """Sensors really mounted by R(δ_s) M_s, δ_s ~ N(0, (0.1°)²) per axis, drawn anew in each of 20
+    realisations (truth model = filter model otherwise, negligible process noise, a consistent
+    prior): with ``mounting_sigma_deg`` 0.1 the filter carries δ_s as states and the mean NEES of
+    (δφ, ω) — filter at the last node, smoother mid-span — is inside the 95 % χ² band; without
+    them (``mounting_sigma_deg`` 0, the same data) it is far above it (measured 124 and 167: the
+    attitude follows the sensors' mean mounting error, which its σ does not hold)."""
+    n_real, dim = 20, 6
+    lo, hi = chi2.ppf(0.025, n_real * dim) / n_real, chi2.ppf(0.975, n_real * dim) / n_real
+    mean = {}
+    for sigma_deg in (0.1, 0.0):
+        rng = np.random.default_rng(31)
+        nees_f, nees_s = [], []
+        for _ in range(n_real):
+            seg = _segment(mounted, mounted.measurements(rng, 0.1 * deg), mounting_sigma_deg=sigma_deg, **QUIET)
+            est, layout = _user_prior(mounted, seg, rng)
+            run = kalman.run_filter(seg, "f2", grid_s=200.0, start=est)
+            assert layout.mounting == (sigma_deg > 0) and run.afm.layout.dim == len(est.x) + 6 * layout.mounting
+            nees_f.append(_nees_attitude_omega(mounted, run, False, -1))
+            kalman.run_smoother(run)
+            nees_s.append(_nees_attitude_omega(mounted, run, True, len(run.t_nodes) // 2))
+        mean[sigma_deg] = (np.mean(nees_f), np.mean(nees_s))
+        if sigma_deg > 0:  # the product's names of the new states
+            assert run.afm.layout.names()[-6:] == [f"mounting_{s}_{a}" for s in MOUNTS for a in "xyz"]
+    print(f"\nmean NEES of (δφ, ω) with mounting states: filter {mean[0.1][0]:.2f}, smoother {mean[0.1][1]:.2f}; "
+          f"without: {mean[0.0][0]:.1f}, {mean[0.0][1]:.1f} (band {lo:.2f}–{hi:.2f})")
+    assert lo <= mean[0.1][0] <= hi and lo <= mean[0.1][1] <= hi
+    assert mean[0.0][0] > hi and mean[0.0][1] > hi
+
+
+def test_the_batch_start_correlates_the_estimate_with_the_mounting_states(mounted):
+    """The start from the batch fit (``initial_estimate``, not inflated) against the truth over 20
+    realisations with sensors really mounted by R(δ_s) M_s, δ_s ~ N(0, (0.1°)²) drawn here: the mean
+    NEES of (z, δ) jointly — δ̂ = 0, the cross covariance −D P_δ with D = ∂ẑ/∂δ_true — is inside its
+    95 % χ² band (measured 17.3; with the sign of the cross term reversed 1150. Leaving the cross term
+    out gives 17.9 here: this mean sees its sign, not its presence)."""
+    cfg = {"methods": {"lsq": {"interval_s": float(mounted.t1)}}}
+    seg0 = _segment(mounted, mounted.measurements(np.random.default_rng(0)), mounting_sigma_deg=0.1, **cfg)
+    model = DynamicModel.from_params(seg0.params)
+    layout = kalman.FilterLayout.of(model)
+    n_z = layout.theta.stop
+    idx = np.r_[0:n_z, layout.mount]
+    q, _ = mounted.truth.state(mounted.t)
+    body = quat.rotate_inverse(q, mounted.env.at(mounted.t)[3])
+    rng = np.random.default_rng(5)
+    nees = []
+    for _ in range(20):
+        delta = rng.normal(0.0, 0.1 * deg, (len(MOUNTS), 3))
+        noise = np.stack([rng.normal(0.0, SIGMA[s], (len(mounted.t), 3)) for s in MOUNTS], axis=1)
+        h = np.stack([body @ (quat.to_matrix(quat.from_rotation_vector(d)) @ MOUNTS[s]) + BIAS[s]
+                      for d, s in zip(delta, MOUNTS, strict=True)], axis=1) + noise
+        seg = replace(seg0, meas=Measurements(mounted.t.copy(), h))
+        est = kalman.initial_estimate(seg, model, layout, 0.0, prior_inflation=1.0)
+        assert est is not None
+        e = np.zeros(layout.dim)
+        e[layout.attitude] = quat.to_rotation_vector(quat.multiply(quat.conjugate(mounted.q0), est.q_ref))
+        e[layout.omega] = est.x[layout.omega] - mounted.w0
+        e[layout.theta] = est.x[layout.theta] - THETA_TRUE[layout.theta_index]
+        e[layout.mount] = est.x[layout.mount] - delta.ravel()
+        nees.append(e[idx] @ np.linalg.solve(est.cov[np.ix_(idx, idx)], e[idx]))
+    n = len(idx)
+    lo, hi = chi2.ppf(0.025, 20 * n) / 20, chi2.ppf(0.975, 20 * n) / 20
+    print(f"\nmean NEES of the batch start (z, δ), {n} components: {np.mean(nees):.2f} (band {lo:.2f}–{hi:.2f})")
+    assert lo <= np.mean(nees) <= hi
+
+
+def test_omega_dot_sigma_is_the_motion_equations_jacobian_against_finite_differences(perfect):
+    """omega_dot_series with a rank-one node covariance u uᵀ is |∂ω̇/∂x · u|: compare with the central
+    difference of ω̇ along the step's curves re-integrated from x ± u (each state component in turn;
+    the biases and mounting states do not move ω̇); and the density-model term is the aerodynamic
+    torque's part of ω̇ on the same curve."""
+    from recon.estimation.kalman_products import motion_derivatives, omega_dot_series
+
+    rng = np.random.default_rng(12)
+    seg = _segment(perfect, perfect.measurements(rng), mounting_sigma_deg=0.1)
+    est, layout = _user_prior(perfect, seg, rng)
+    est = kalman._with_mounting(est, layout, seg.sensors)
+    afm = kalman.AttitudeFilterModel(DynamicModel.from_params(seg.params), perfect.env, layout, rtol=1e-12)
+    x = est.x.copy()
+    x[layout.attitude] = [2e-3, -1e-3, 3e-3]
+    t_a, t_b = 400.0, 600.0
+    t = np.linspace(t_a + 5.0, t_b, 9)
+
+    def curve(xx):  # the step's curve as the product integrates it: back from the node t_b
+        return afm._motion(afm.integrate(xx, est.q_ref, t_b, t_a), t, xx)
+
+    def wdot(xx):
+        q, w, _ = curve(xx)
+        return motion_derivatives(afm, t, q, w, afm.theta_full(xx))[0]
+
+    motion = curve(x)
+    scale = {"dphi": 1e-5, "omega": 1e-7, "aero": 1e-3, "gyro": 1e-3, "torque": 1e-7, "bias": 1.0, "mounting": 1e-4}
+    for j, name in enumerate(layout.names()):
+        u = np.zeros(layout.dim)
+        u[j] = next(v for k, v in scale.items() if name.startswith(k))
+        _, sig = omega_dot_series(afm, t, motion, x, np.outer(u, u))
+        fd = (wdot(x + u) - wdot(x - u)) / 2.0
+        assert np.max(np.abs(np.abs(fd) - sig)) <= 1e-4 * np.max(np.abs(fd)) + 1e-16, name
+        if name.startswith(("bias", "mounting")):
+            assert np.all(sig == 0.0), name
+    # the density-model term alone (zero covariance, ε_D = 1) is |ω̇ − ω̇ without the aerodynamic torque|
+    q, w, _ = motion
+    theta = afm.theta_full(x)
+    no_aero = np.where(np.arange(12) < 3, 0.0, theta)
+    aero = np.abs(motion_derivatives(afm, t, q, w, theta)[0] - motion_derivatives(afm, t, q, w, no_aero)[0])
+    _, sig = omega_dot_series(afm, t, motion, x, np.zeros((layout.dim, layout.dim)), drag_relative_sigma=1.0)
+    np.testing.assert_allclose(sig, aero, rtol=1e-9, atol=1e-18)
+    assert aero.max() > 0

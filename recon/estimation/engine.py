@@ -139,10 +139,10 @@ def with_overrides(settings, **changes):
 def consider_covariance(normal, j_z, j_c, cov_c):
     """What consider parameters c add to the covariance of ẑ: (G P_c Gᵀ, G).
 
-    ẑ minimises Σ r(z, c)² at the assumed c = 0; a true c shifts it by δẑ = G c with
-    G = ∂ẑ/∂c = −(J_zᵀ J_z)⁻¹ J_zᵀ J_c (``normal`` = J_zᵀ J_z, prior rows included; ``j_z``,
-    ``j_c`` the whitened Jacobians of the data rows with respect to z and c), so
-    Cov ẑ = σ̂² (J_zᵀ J_z)⁻¹ + G P_c Gᵀ (Bierman's consider covariance).
+    ẑ minimises Σ r(z, c)² at the assumed c = 0. G = ∂ẑ/∂c = −(J_zᵀ J_z)⁻¹ J_zᵀ J_c is how ẑ moves
+    with the c put into the model (``normal`` = J_zᵀ J_z, prior rows included; ``j_z``, ``j_c`` the
+    whitened Jacobians of the data rows with respect to z and c), so data made with a true c give
+    ẑ − z = −G c, and Cov ẑ = σ̂² (J_zᵀ J_z)⁻¹ + G P_c Gᵀ (Bierman's consider covariance).
     """
     gain = -np.linalg.solve(normal, j_z.T @ j_c)
     return gain @ cov_c @ gain.T, gain

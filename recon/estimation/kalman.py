@@ -6,16 +6,23 @@ The generic filter algebra — prediction Z_n, P'_n^{-1}; the f1 and f2 costs mi
 Gauss–Newton; the smoother's g and Q_n — is :mod:`recon.estimation.information`. This module
 supplies the attitude models F_n, G_n for it and runs it over a segment.
 
-State at node t_n (:class:`FilterLayout`), dimension 6 + n_θ + 3 n_s (15 for one sensor with the
-aerodynamic p and the gyrostatic k, the dissertation's torque set):
+State at node t_n (:class:`FilterLayout`), dimension 6 + n_θ + 3 n_s (+ 3 n_s) (15 for one sensor
+with the aerodynamic p and the gyrostatic k, the dissertation's torque set):
 
-    x = (δφ, ω, θ_free, b_1, …, b_s),  q(t_n) = q_ref,n ⊗ exp(δφ/2)
+    x = (δφ, ω, θ_free, b_1, …, b_s [, δ_1, …, δ_s]),  q(t_n) = q_ref,n ⊗ exp(δφ/2)
 
 δφ a body-frame rotation about the node's reference quaternion, ω the absolute rate [rad/s],
 θ_free the torque parameters the parameter file estimates (as the batch LSQ), b_s the bias [nT]
 of each used magnetometer in its own frame. θ and b are constant on each step and receive
 process noise: x_n = F_n(x_{n-1}) + η_n, L_n = diag(σ_block² Δt_n) with the random-walk densities
-of ``methods.kalman.process_noise``.
+of ``methods.kalman.process_noise``. When any used sensor has ``mounting_sigma_deg`` > 0
+(``SensorModel.has_mounting_error``; the default 0.1°) the state also holds each sensor's small
+mounting rotation δ_s (body axes, the estimated mounting R(δ_s) M_s): constant, no process noise
+(the 1e-15 floor of every zero density), started at 0 with the prior P_δ — the filter's
+counterpart of the batch method's mounting consider parameters. Without them a mounting error of
+hundredths of a degree turns the filtered body frame by the sensors' mean δ, which the attitude
+σ does not hold (mean NEES of (δφ, ω) 124 against 6 on a simulated 6000-s interval with 0.1°).
+With ``mounting_sigma_deg`` 0 everywhere the layout, and every result, is the one without.
 
 F_n integrates the motion equations *and* their variational equations from t_{n-1} to t_n
 (:func:`recon.integrate.integrate_attitude`) and expresses the end attitude about the reference
@@ -26,7 +33,9 @@ rotation-vector chart at both ends (exact, not a small-angle approximation):
 
 G_n: every valid sample of every used sensor in (t_{n-1}, t_n], h = M_sᵀ R(q(t))ᵀ H(t) + b_s, q(t)
 from the DOP853 dense output; for f1 integrated back from t_n to t_{n-1} (from x_n), for f2
-forward from t_{n-1} (G̃_n = G_n ∘ F_n). K_n = diag(σ_s²).
+forward from t_{n-1} (G̃_n = G_n ∘ F_n). K_n = diag(σ_s²). With mounting states the exact rotation
+h = M_sᵀ R(δ_s)ᵀ R(q)ᵀ H + b_s, ∂h/∂δ_s = M_sᵀ [b′×] J_r(δ_s), b′ = R(δ_s)ᵀ R(q)ᵀ H (at δ_s = 0 the
+batch method's linearisation ``SensorModel.mounting_jacobian``).
 
 Re-centring (multiplicative attitude): the reference of node n is first the predicted attitude
 (so x'_n has δφ = 0); after the update x̂_n has δφ̂ ≠ 0, and the reference is moved onto it,
@@ -42,7 +51,8 @@ is the last DOP853 step end at least 50 s ahead (t_n − t_{n-1} ∈ [50, 100] s
 
 Start: with no prior knowledge, from the batch method's global first stage and fit on the first
 interval (:func:`initial_estimate`); its formal covariance inflated by ``prior_inflation`` (the
-prior uses the same data as the first filter steps).
+prior uses the same data as the first filter steps). With mounting states the start is the joint
+(ẑ, δ) of the fit that took δ = 0, [[k P_formal + D P_δ Dᵀ, −D P_δ], [−P_δ Dᵀ, P_δ]], D = ∂ẑ/∂δ_true.
 
 Outliers: samples whose standardised innovation exceeds ``methods.kalman.innovation_reject_sigma``
 are dropped from the update, flagged and counted. Divergence: the NIS summed over the last
@@ -62,10 +72,13 @@ from functools import cached_property
 import numpy as np
 
 from .. import dynamics
+from .. import quaternion as quat
 from ..integrate import N_Z, Z_ATTITUDE, Z_OMEGA, integrate_attitude
 from . import information as inf
-from .lsq_dynamic import DynamicModel, InitialState, fit_interval, screened_first_stage
+from .engine import consider_covariance
+from .lsq_dynamic import DynamicModel, InitialState, fit_interval, model_field, screened_first_stage
 from .progress import Progress
+from .sensors import centred_residuals
 from .status import Status
 
 __all__ = ["FilterLayout", "StepSamples", "AttitudeFilterModel", "FilterRun", "initial_estimate", "run_filter", "run_smoother",
@@ -78,15 +91,20 @@ GN_OPTIONS = inf.GaussNewtonOptions(rtol=0.0, atol=1e-2, max_iter=30)
 
 @dataclass(frozen=True)
 class FilterLayout:
-    """Layout of the filter state: δφ (3), ω (3), the estimated θ components, 3 biases per sensor."""
+    """Layout of the filter state: δφ (3), ω (3), the estimated θ components, 3 biases per sensor
+    and, with ``mounting``, a small mounting rotation δ_s (3, body axes) per sensor — constant
+    states with the prior ``mounting_sigma_deg``, the filter's counterpart of the batch method's
+    mounting consider parameters (METHODS.md §1b, §1c)."""
 
     theta_index: np.ndarray  # indices into the 12 components of θ
     sensors: tuple
+    mounting: bool = False
 
     @classmethod
     def of(cls, model: DynamicModel) -> FilterLayout:
-        """The layout for a dynamic model: the θ it estimates, its sensors."""
-        return cls(np.flatnonzero(model.free[6:]), tuple(model.sensors.sensors))
+        """The layout for a dynamic model: the θ it estimates, its sensors, and mounting states when
+        any of them has a mounting σ (``SensorModel.has_mounting_error``)."""
+        return cls(np.flatnonzero(model.free[6:]), tuple(model.sensors.sensors), model.sensors.has_mounting_error)
 
     # cached: read at every evaluation of F_n and G_n
     @cached_property
@@ -99,7 +117,7 @@ class FilterLayout:
 
     @cached_property
     def dim(self) -> int:
-        return 6 + self.n_theta + 3 * self.n_sensors
+        return 6 + self.n_theta + 3 * self.n_sensors * (2 if self.mounting else 1)
 
     attitude = slice(0, 3)
     omega = slice(3, 6)
@@ -110,15 +128,21 @@ class FilterLayout:
 
     @cached_property
     def bias(self) -> slice:
-        return slice(6 + self.n_theta, self.dim)
+        return slice(6 + self.n_theta, 6 + self.n_theta + 3 * self.n_sensors)
+
+    @cached_property
+    def mount(self) -> slice:
+        """The mounting rotations δ_s (empty without ``mounting``)."""
+        return slice(self.bias.stop, self.dim)
 
     def names(self) -> list[str]:
         return (["dphi1", "dphi2", "dphi3", "omega1", "omega2", "omega3"] + [dynamics.PARAM_NAMES[i] for i in self.theta_index]
-                + [f"bias_{s}_{a}" for s in self.sensors for a in "xyz"])
+                + [f"bias_{s}_{a}" for s in self.sensors for a in "xyz"]
+                + ([f"mounting_{s}_{a}" for s in self.sensors for a in "xyz"] if self.mounting else []))
 
     def units(self) -> list[str]:
         return (["rad"] * 3 + ["rad s-1"] * 3 + [dynamics.PARAM_UNITS[i] for i in self.theta_index]
-                + ["nT"] * (3 * self.n_sensors))
+                + ["nT"] * (3 * self.n_sensors) + (["rad"] * (3 * self.n_sensors) if self.mounting else []))
 
     def z_columns(self) -> np.ndarray:
         """Mask over the 18 components of z (δφ, ω0, θ) that the state carries."""
@@ -223,6 +247,16 @@ class AttitudeFilterModel:
         t = t_samples[times]
         return StepSamples(t, self.env.at(t)[3], at, si, np.swapaxes(self.model.sensors.mounts[si], -1, -2))
 
+    def mounting_rotations(self, x) -> np.ndarray:
+        """R(δ_s) (s, 3, 3) of the mounting states: the estimated mounting of sensor s is R(δ_s) M_s."""
+        return np.array([_rotation_matrix(d) for d in x[self.layout.mount].reshape(self.layout.n_sensors, 3)])
+
+    def sensor_mounts(self, x) -> np.ndarray:
+        """The sensors' mountings (s, 3, 3) sensor → body at state x: R(δ_s) M_s with the mounting
+        states, the nominal M_s without."""
+        mounts = self.model.sensors.mounts
+        return self.mounting_rotations(x) @ mounts if self.layout.mounting else mounts
+
     def _measurement(self, x, q, s, samples: StepSamples):
         """(ĥ + b (m,), ∂/∂x (m, dim)) from the motion at the sample times: q (u, 4), ∂(q, ω)/∂x (u, 7, dim)."""
         lay = self.layout
@@ -230,15 +264,29 @@ class AttitudeFilterModel:
         # body field R(q)ᵀ H and its derivative ∂(R(q)ᵀ H)/∂q · ∂q/∂x, once per time
         b = dynamics.to_body(q, samples.field_nT)
         db_dx = dynamics.to_body_jacobian(q, samples.field_nT) @ s[:, 0:4, :nz]
+        mount_t = samples.mount_t
+        if lay.mounting:
+            # ĥ_s = M_sᵀ R(δ_s)ᵀ R(q)ᵀ H: the exact rotation of each sensor by its mounting state
+            rot = self.mounting_rotations(x)
+            mount_t = np.swapaxes(rot @ self.model.sensors.mounts, -1, -2)[samples.sensor]
         # ĥ_s = M_sᵀ R(q)ᵀ H in each sample's own sensor, and its Jacobian
-        h = np.einsum("kij,kj->ki", samples.mount_t, b[samples.at])
+        h = np.einsum("kij,kj->ki", mount_t, b[samples.at])
         g = h + x[lay.bias].reshape(lay.n_sensors, 3)[samples.sensor]
         k = len(samples.at)
         jac = np.zeros((k, 3, lay.dim))
-        jac[:, :, :nz] = samples.mount_t @ db_dx[samples.at]
+        jac[:, :, :nz] = mount_t @ db_dx[samples.at]
         # ∂(ĥ + b_s)/∂b_s = I
         axis = np.arange(3)
-        jac[np.arange(k)[:, None], axis, lay.bias.start + 3 * samples.sensor[:, None] + axis] = 1.0
+        rows = np.arange(k)[:, None]
+        jac[rows, axis, lay.bias.start + 3 * samples.sensor[:, None] + axis] = 1.0
+        if lay.mounting:
+            # ∂ĥ_s/∂δ_s = M_sᵀ [b′×] J_r(δ_s) with b′ = R(δ_s)ᵀ b, since R(δ + ε) = R(δ) exp([J_r(δ) ε]×);
+            # at δ = 0 this is SensorModel.mounting_jacobian. Written M_sᵀ R(δ_s)ᵀ [b×] R(δ_s) J_r(δ_s):
+            # [b×] once per time, R J_r once per sensor
+            rot_jr = rot @ np.array([_right_jacobian(d) for d in x[lay.mount].reshape(lay.n_sensors, 3)])
+            j_m = mount_t @ quat.skew(b)[samples.at] @ rot_jr[samples.sensor]  # (k, 3, 3)
+            cols = lay.mount.start + 3 * samples.sensor[:, None] + axis  # (k, 3): this sample's δ_s
+            jac[rows[:, :, None], axis[None, :, None], cols[:, None, :]] = j_m
         return g.reshape(-1), jac.reshape(-1, lay.dim)
 
     def measurement_model(self, x, q_ref, t_from, t_to, samples: StepSamples, sol=None):
@@ -349,6 +397,17 @@ def _skew_terms(phi):
     return a * a + b * b + c * c, k, k2
 
 
+def _rotation_matrix(phi) -> np.ndarray:
+    """R(φ) = exp([φ]×) = I + sin θ/θ [φ]× + (1 − cos θ)/θ² [φ]×², θ = |φ| (quat.to_matrix(quat.from_rotation_vector(φ)))."""
+    th2, k, k2 = _skew_terms(phi)
+    th = math.sqrt(th2)
+    if th < 1e-6:
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    return np.array([[float(i == j) + a * k[i][j] + b * k2[i][j] for j in range(3)] for i in range(3)])
+
+
 def _right_jacobian(phi) -> np.ndarray:
     """J_r(φ) = I − (1 − cos θ)/θ² [φ]× + (θ − sin θ)/θ³ [φ]×², θ = |φ| (quat.right_jacobian)."""
     th2, k, k2 = _skew_terms(phi)
@@ -369,12 +428,15 @@ def _right_jacobian_inverse(phi) -> np.ndarray:
 
 
 def process_noise(layout: FilterLayout, settings, dt_s) -> np.ndarray:
-    """L_n as variances (dim,): random-walk densities σ² Δt per block (``methods.kalman.process_noise``)."""
+    """L_n as variances (dim,): random-walk densities σ² Δt per block (``methods.kalman.process_noise``);
+    the mounting states are constant (density 0, floored as every zero density)."""
     pn = settings.process_noise
     per_theta = np.repeat([pn.aero_m3_per_sqrt_s, pn.gyrostatic_per_sqrt_s, pn.dipole_Am2_per_sqrt_s, pn.torque_Nm_per_sqrt_s], 3)
     sig = np.concatenate([np.full(3, pn.attitude_rad_per_sqrt_s), np.full(3, pn.omega_rad_s_per_sqrt_s),
-                          per_theta[layout.theta_index], np.full(3 * layout.n_sensors, pn.bias_nT_per_sqrt_s)])
-    # a zero density would make L_n singular: a floor far below any physical effect
+                          per_theta[layout.theta_index], np.full(3 * layout.n_sensors, pn.bias_nT_per_sqrt_s),
+                          np.zeros(layout.mount.stop - layout.mount.start)])
+    # a zero density would make L_n singular: a floor far below any physical effect (1e-15 rad/√s on a
+    # mounting state is 2.5e-13 rad over a 16-h span)
     return np.maximum(sig, 1e-15) ** 2 * dt_s
 
 
@@ -394,7 +456,17 @@ def initial_estimate(segment, model: DynamicModel, layout: FilterLayout, t_start
     """The filter's start with no prior knowledge: the batch method's global first stage and fit
     on [t_start, t_start + interval_s]; the state and its formal covariance at t_start, the
     covariance inflated by ``prior_inflation``, biases from the fit (residual means) with 1-σ
-    ``bias_sigma_nT``. None when no batch solution is found."""
+    ``bias_sigma_nT``. None when no batch solution is found.
+
+    With mounting states (``layout.mounting``) they start at 0 with the prior P_δ
+    (``mounting_sigma_deg``), and the joint covariance of (ẑ, δ) is the consistent one of a fit
+    that took δ = 0 (errors e = estimate − truth: e_z = D δ_true + noise, e_δ = −δ_true):
+
+        [[k P_formal + D P_δ Dᵀ, −D P_δ], [−P_δ Dᵀ, P_δ]],      D = ∂ẑ/∂δ_true
+
+    (:func:`_mounting_shift`; the fit's covariance is P_formal + D P_δ Dᵀ), only the data's part
+    inflated by k = ``prior_inflation``: the mounting prior is not information from the data that
+    the first filter steps use again."""
     settings = segment.params.methods.lsq
     t_end = min(t_start + settings.interval_s, segment.t_last)
     meas = segment.meas.window(t_start, t_end)
@@ -414,9 +486,61 @@ def initial_estimate(segment, model: DynamicModel, layout: FilterLayout, t_start
     cols = np.flatnonzero(fit.free)  # components of z in the fit's covariance
     want = np.flatnonzero(layout.z_columns())
     pos = [int(np.flatnonzero(cols == c)[0]) for c in want]
-    cov[:6 + layout.n_theta, :6 + layout.n_theta] = fit.covariance[np.ix_(pos, pos)] * prior_inflation
+    z = slice(0, 6 + layout.n_theta)
+    p_z = fit.covariance[np.ix_(pos, pos)]
+    if layout.mounting:
+        shift = _mounting_shift(model, env, meas, fit)[pos]
+        formal = p_z - shift @ model.sensors.mounting_covariance() @ shift.T  # what with_mounting_consider added, taken off
+        p_delta = _mounting_prior(model.sensors)
+        cov[z, z] = formal * prior_inflation + shift @ p_delta @ shift.T
+        cov[z, layout.mount] = -shift @ p_delta
+        cov[layout.mount, z] = cov[z, layout.mount].T
+        cov[layout.mount, layout.mount] = p_delta
+    else:
+        cov[z, z] = p_z * prior_inflation
     cov[layout.bias, layout.bias] = np.eye(3 * layout.n_sensors) * bias_sigma_nT**2
     return Estimate0(t_start, x, cov, p.q0, f"batch start on [{t_start:.0f}, {t_end:.0f}] s: {msg}")
+
+
+def _mounting_shift(model: DynamicModel, env, meas, fit) -> np.ndarray:
+    """D = ∂ẑ/∂δ_true (n_free, 3 s): how true mounting errors δ_s move the estimate of a batch fit
+    that assumed δ = 0, ẑ − z = D δ_true to first order. It is minus the consider gain
+    G = −(J_zᵀ J_z)⁻¹ J_zᵀ J_δ of :func:`recon.estimation.engine.consider_covariance` (G is ∂ẑ/∂δ
+    for a δ put into the *model*; data made with δ_true need the model at δ_true to be fitted
+    without bias, so ẑ(0) ≈ z − G δ_true), recomputed as
+    :func:`recon.estimation.lsq_dynamic.with_mounting_consider` computes it (the same model field on
+    the samples kept, the same prior rows), so that D P_δ Dᵀ is what that added."""
+    sensors = model.sensors
+    kept = meas.with_rejected(fit.rejected)
+    h, jac = model_field(model, fit.solution, env, kept.t_s, jacobian=True)
+    jac = np.concatenate([jac, sensors.mounting_jacobian(h)], axis=-1)
+    full_free = np.concatenate([fit.free, np.ones(jac.shape[-1] - len(fit.free), bool)])
+    _, jr, _, _, _ = centred_residuals(sensors, kept, h, jac, full_free)
+    nf = int(fit.free.sum())
+    j_z = jr[:, :nf]
+    _, j_p = model.prior_rows(fit.point.theta, fit.free)
+    _, gain = consider_covariance(j_z.T @ j_z + j_p.T @ j_p, j_z, jr[:, nf:], sensors.mounting_covariance())
+    return -gain
+
+
+def _mounting_prior(sensors) -> np.ndarray:
+    """Covariance (3 s, 3 s) [rad²] of the mounting states at a start; a sensor given σ = 0 keeps
+    a tiny one (1e-9 rad), since the information form needs a regular covariance."""
+    return sensors.mounting_covariance(floor_rad=1e-9)
+
+
+def _with_mounting(start: Estimate0, layout: FilterLayout, sensors) -> Estimate0:
+    """A given start in the layout without mounting states, extended by them (0, with the prior
+    ``mounting_sigma_deg``, uncorrelated) when the filter has them; any other size is an error."""
+    n = len(start.x)
+    if n == layout.dim:
+        return start
+    if not (layout.mounting and n == layout.mount.start):
+        raise ValueError(f"the given start has {n} state components, the filter {layout.dim} ({', '.join(layout.names())})")
+    cov = np.zeros((layout.dim, layout.dim))
+    cov[:n, :n] = start.cov
+    cov[layout.mount, layout.mount] = _mounting_prior(sensors)
+    return replace(start, x=np.concatenate([start.x, np.zeros(layout.dim - n)]), cov=cov)
 
 
 def next_f1_node(afm: AttitudeFilterModel, x, q_ref, t_a, t_last):
@@ -501,7 +625,8 @@ def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=N
     """The forward pass of variant ``"f1"`` or ``"f2"`` over a prepared segment.
 
     ``grid_s`` is the f2 grid step (default the first of ``methods.kalman.grid_s_f2``); ``start``
-    an :class:`Estimate0` (default: :func:`initial_estimate` at the segment start);
+    an :class:`Estimate0` (default: :func:`initial_estimate` at the segment start; one without the
+    mounting states of the layout is extended by them, uncorrelated, with their prior);
     ``noise_scale`` multiplies every process-noise density (for :func:`tune_process_noise`);
     ``progress`` True shows a bar (seconds of data done, failed steps), a callable receives the updates.
     """
@@ -515,7 +640,10 @@ def run_filter(segment, variant="f2", *, grid_s=None, start=None, reject_sigma=N
     layout = FilterLayout.of(model)
     afm = AttitudeFilterModel(model, segment.make_env(segment.t_first, segment.t_last), layout, params.methods.lsq.rtol)
     messages = []
-    est = start or initial_estimate(segment, model, layout, segment.t_first, prior_inflation=prior_inflation)
+    if start is not None:
+        est = _with_mounting(start, layout, model.sensors)
+    else:
+        est = initial_estimate(segment, model, layout, segment.t_first, prior_inflation=prior_inflation)
     if est is None:
         raise RuntimeError("the filter found no batch solution to start from on the first interval")
     messages.append(est.message)

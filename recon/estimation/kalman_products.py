@@ -3,12 +3,17 @@
 Between nodes the series is the motion integrated back from the node estimate x_n over
 (t_{n-1}, t_n] — the model curve the update fitted (f1 integrates back from x̂_n; for f2,
 x̂_n = F_n(x*_{n-1}), so it is the forward curve from x*_{n-1}); for the smoother, from x̃_n. Its
-formal σ is the node covariance propagated along the curve through the variational equations.
+formal σ is the node covariance propagated along the curve through the variational equations;
+ω̇ comes from the motion equations along the curve, its σ from the node covariance through their
+Jacobians and the density model's error of the aerodynamic torque (:func:`omega_dot_series`).
 The series jumps at the nodes by what the next update (or the process noise) moved: the angular
-acceleration of a filter is discontinuous in time (METHODS.md §1c).
+acceleration of a filter is discontinuous in time (METHODS.md §1c). With the filter's mounting
+states the residuals are those of the sensors turned by each node's estimate R(δ_s) M_s.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 
@@ -19,7 +24,7 @@ from .products import attitude_series, sample_residuals, sensor_mountings
 from .sensors import field_in_sensors
 from .status import Status, flag_attributes
 
-__all__ = ["filter_product", "node_segments"]
+__all__ = ["filter_product", "node_segments", "omega_dot_series", "motion_derivatives"]
 
 
 def node_segments(run, smoothed=False):
@@ -31,16 +36,51 @@ def node_segments(run, smoothed=False):
     return out
 
 
-def _state_sigma(run, sol, t, x_node, cov_node):
-    """1-σ of the attitude (body small angles) and ω along a segment from the node covariance."""
-    s = run.afm._state_columns(sol, t, x_node)  # (…, 7, dim)
-    q, _ = sol.state(t)
+def _state_sigma(q, s, cov_node):
+    """1-σ of the attitude (body small angles) and ω along a step's curve from the node covariance:
+    q (…, 4) and ∂(q, ω)/∂x_node (…, 7, dim) there; δϑ = 2 Ξ(q)ᵀ δq, P_y = S P Sᵀ."""
     xi_t = np.swapaxes(dynamics.xi(q), -1, -2)
     sa = 2.0 * np.einsum("...ij,...jk->...ik", xi_t, s[..., 0:4, :])
     sw = s[..., 4:7, :]
     pa = np.einsum("...ik,kl,...jl->...ij", sa, cov_node, sa)
     pw = np.einsum("...ik,kl,...jl->...ij", sw, cov_node, sw)
     return np.sqrt(np.diagonal(pa, axis1=-2, axis2=-1)), np.sqrt(np.diagonal(pw, axis1=-2, axis2=-1))
+
+
+def motion_derivatives(afm, t, q, w, theta):
+    """(ω̇ (n, 3), ∂f_ω/∂y (n, 3, 7), ∂f_ω/∂θ (n, 3, 12)) of the motion equations at times t along
+    q (n, 4), ω (n, 3) with the torque parameters θ (12,) (``dynamics.rhs``, one call per time)."""
+    body, env = afm.model.body, afm.env
+    out = [dynamics.rhs(ti, np.concatenate([qi, wi]), theta, body, env, jacobian=True)
+           for ti, qi, wi in zip(t, q, w, strict=True)]
+    f = np.array([o[0][4:7] for o in out]).reshape(-1, 3)
+    a = np.array([o[1][4:7] for o in out]).reshape(-1, 3, 7)
+    b = np.array([o[2][4:7] for o in out]).reshape(-1, 3, dynamics.N_PARAM)
+    return f, a, b
+
+
+def omega_dot_series(afm, t, motion, x_node, cov_node, drag_relative_sigma=0.0):
+    """ω̇ (n, 3) [rad/s²] along a step's curve at times t, and its 1-σ (n, 3) (docs/METHODS.md §1c);
+    ``motion`` = (q, ω, ∂(q, ω)/∂x_node) there, :meth:`AttitudeFilterModel._motion` of the curve
+    integrated from the node state x_node:
+
+        ω̇ = f_ω(q, ω; θ),      ∂ω̇/∂x = ∂f_ω/∂y · ∂y/∂x + ∂f_ω/∂θ_free,      P_ω̇ = (∂ω̇/∂x) P_n (∂ω̇/∂x)ᵀ
+
+    with y = (q, ω)(t), ∂y/∂x the variational equations with respect to the node state and P_n the
+    node covariance; plus the density model's error of the aerodynamic torque, (ε_D I⁻¹ M_a)² per
+    axis, ε_D = ``drag_relative_sigma`` — as the batch method's ``lsq_dynamic.omega_dot_sigma``
+    (the data fix q and ω, not the torque's variation: a model's ω̇ carries its torque error)."""
+    lay = afm.layout
+    q, w, s = motion
+    theta = afm.theta_full(x_node)
+    wdot, f_y, f_theta = motion_derivatives(afm, t, q, w, theta)
+    # ∂ω̇/∂x = ∂f_ω/∂y · ∂y/∂x, and ∂f_ω/∂θ on the θ components the state carries
+    jac = f_y @ s
+    jac[:, :, lay.theta] += f_theta[:, :, lay.theta_index]
+    var = np.einsum("nik,kl,nil->ni", jac, cov_node, jac)
+    # M_a is linear in p: I⁻¹ M_a = ∂f_ω/∂p · p
+    aero = f_theta[:, :, dynamics.THETA_AERO] @ theta[dynamics.THETA_AERO]
+    return wdot, np.sqrt(np.maximum(var, 0.0) + (drag_relative_sigma * aero) ** 2)
 
 
 def filter_product(run, *, step_s=10.0):
@@ -61,21 +101,26 @@ def filter_product(run, *, step_s=10.0):
     sa = np.full((len(t), 3), np.nan)
     sw = np.full((len(t), 3), np.nan)
     wdot = np.full((len(t), 3), np.nan)
+    swdot = np.full((len(t), 3), np.nan)
     body, env = run.afm.model.body, run.afm.env
+    drag_sigma = float(seg.params.aerodynamics.drag_relative_sigma)
     for k, sol in enumerate(sols):
         m = own == k
         if not m.any():
             continue
         tk = np.clip(t[m], run.steps[k].t0, run.steps[k].t1)
-        q[m], w[m] = sol.state(tk)
-        sa[m], sw[m] = _state_sigma(run, sol, tk, x[k + 1], cov[k + 1])
+        # one evaluation of the dense output: q, ω and ∂(q, ω)/∂x_n
+        motion = run.afm._motion(sol, tk, x[k + 1])
+        q[m], w[m] = motion[0], motion[1]
+        sa[m], sw[m] = _state_sigma(motion[0], motion[2], cov[k + 1])
         # ω̇ from the motion equations along the step's curve, with the node's torque parameters
-        theta = run.afm.theta_full(x[k + 1])
-        wdot[m] = [dynamics.rhs(ti, np.concatenate([qi, wi]), theta, body, env)[4:7]
-                   for ti, qi, wi in zip(tk, q[m], w[m], strict=True)]
+        wdot[m], swdot[m] = omega_dot_series(run.afm, tk, motion, x[k + 1], cov[k + 1], drag_sigma)
     data = attitude_series(t, q / np.linalg.norm(q, axis=1, keepdims=True), w, sa, sw, seg.orbit, label=run.method)
     data["omega_dot"] = (("time", "axis"), wdot, {"units": "rad s-2", "long_name": "absolute angular acceleration in body axes, "
                                                                               "from the motion equations along the series"})
+    data["omega_dot_sigma"] = (("time", "axis"), swdot,
+                               {"units": "rad s-2", "long_name": "1-sigma of omega_dot: the node covariance through the "
+                                "motion equations, and the aerodynamic torque's density-model error (drag_relative_sigma)"})
     data["step_index"] = ("time", own.astype(np.int32), {"long_name": "filter step (t_{n-1}, t_n] whose curve gives the series"})
 
     class _Fit:  # what the residual builder needs of each step
@@ -98,7 +143,9 @@ def filter_product(run, *, step_s=10.0):
         st = run.steps[k]
         tk = np.clip(ts, st.t0, st.t1)
         qk, _ = sols[k].state(tk)
-        return field_in_sensors(seg.sensors, qk, run.afm.env.at(tk)[3])
+        # with mounting states, each sensor turned by the node's estimate R(δ_s) M_s
+        sensors = replace(seg.sensors, mounts=run.afm.sensor_mounts(x[k + 1])) if lay.mounting else seg.sensors
+        return field_in_sensors(sensors, qk, run.afm.env.at(tk)[3])
 
     res, in_seg = sample_residuals(seg.telemetry, epoch, t_a, t_b, seg.sensors.sensors, owner, fits, model_field, seg.meas.t_s)
     data.update(res)
@@ -135,7 +182,8 @@ def filter_product(run, *, step_s=10.0):
         "node_time": ("node", at_seconds(t_nodes, epoch), {"long_name": "filter nodes t_n"}),
         "node_quaternion": (("node", "component"), q_ref,
                             {"units": "1", "long_name": "attitude at the node (reference, dphi = 0)"}),
-        "node_state": (("node", "state"), x, {"long_name": "state x_n: dphi, omega, estimated theta, biases"}),
+        "node_state": (("node", "state"), x, {"long_name": "state x_n: dphi, omega, estimated theta, biases"
+                                                            + (", mounting rotations" if lay.mounting else "")}),
         "node_state_sigma": (("node", "state"), sig, {"long_name": "formal 1-sigma of x_n"}),
         "mag_bias": (("node", "sensor_used", "axis"), bias, {"units": "nT", "long_name": "estimated magnetometer bias"}),
         "mag_bias_sigma": (("node", "sensor_used", "axis"), bias_sig, {"units": "nT"}),
