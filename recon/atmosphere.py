@@ -22,12 +22,14 @@ from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
 
+import numba
 import numpy as np
 
+from .constants import WGS84_A, WGS84_F
 from .frames import geodetic_from_greenwich, gmst, sun_direction_inertial
 
 __all__ = ["H_MIN_KM", "H_MAX_KM", "tables", "f0_column", "night_density", "factor_polynomial", "kp_factor", "semiannual",
-           "SolarGeomagnetic", "density"]
+           "SolarGeomagnetic", "density", "compiled_tables", "density_point"]
 
 H_MIN_KM, H_MAX_KM = 120.0, 1500.0
 
@@ -148,3 +150,104 @@ def density(r_greenwich_m, times, indices: SolarGeomagnetic) -> np.ndarray:
     k3 = factor_polynomial("K3", h, col) * (f107 - f81) / (f81 + np.abs(f107 - f81))
     k4 = factor_polynomial("K4", h, col) * kp_factor(np.broadcast_to(indices.kp, h.shape), col)
     return night_density(h, col) * k0 * (1.0 + k1 + k2 + k3 + k4)
+
+
+# ------------------------------------------------------------------------ compiled, one point
+_POLY_ORDER = "alcdbe"  # ρ_n's exponent, then K0'…K4': the first axis of the packed polynomials
+
+
+@lru_cache(maxsize=1)
+def compiled_tables() -> tuple:
+    """The tables of :func:`tables` packed as arrays for :func:`density_point`.
+
+    Returns
+    -------
+    (poly, h_switch, f0, rho0, n, phi1, e5_8, a_semiannual)
+        ``poly`` (2, 6, 7, 7): [below/above the switch height, polynomial ("a", "l", "c", "d",
+        "b", "e": ρ_n's exponent and K0'…K4'), coefficient (ascending, zero-padded), F0 column];
+        ``h_switch`` (6, 7) [km]; the rest as in :func:`tables`.
+    """
+    t = tables()
+    poly = np.zeros((2, len(_POLY_ORDER), 7, len(t["F0"])))
+    switch = np.empty((len(_POLY_ORDER), len(t["F0"])))
+    for k, name in enumerate(_POLY_ORDER):
+        lo, hi, h_switch = t[name]
+        poly[0, k, :len(lo)], poly[1, k, :len(hi)], switch[k] = lo, hi, h_switch
+    return (poly, switch, np.ascontiguousarray(t["F0"], float), float(t["rho0"]), np.asarray(t["n"], float),
+            np.asarray(t["phi1"], float), np.ascontiguousarray(t["e5_8"], float), np.asarray(t["A"], float))
+
+
+@numba.njit(cache=True)
+def _poly_point(poly, switch, k, h, col):
+    """Polynomial ``k`` of the packed tables at height h [km] (Horner, as ``_poly``)."""
+    side = 1 if h > switch[k, col] else 0
+    acc = 0.0
+    for i in range(poly.shape[2] - 1, -1, -1):
+        acc = acc * h + poly[side, k, i, col]
+    return acc
+
+
+@numba.njit(cache=True)
+def density_point(x, y, z, jd, day_of_year, f107, f81, kp, poly, switch, f0s, rho0, n_coef, phi1, e5_8, a_semi):
+    """GOST density [kg/m³] at one Greenwich position (x, y, z) [m], compiled: the arithmetic of
+    :func:`density` (and of the frames' geodetic height, Sun and GMST it calls) for one point, so
+    that a compiled orbit right-hand side can evaluate it at every stage.
+
+    Parameters
+    ----------
+    x, y, z : float
+        Greenwich position [m].
+    jd : float
+        Julian date (UTC) of the time.
+    day_of_year : float
+        Fractional day of the year of the time (:func:`recon.epochs.day_of_year`).
+    f107, f81, kp : float
+        The indices (already lagged, :func:`recon.spaceweather.gost_indices`).
+    poly, switch, f0s, rho0, n_coef, phi1, e5_8, a_semi
+        :func:`compiled_tables`.
+
+    Returns
+    -------
+    float
+        ρ, or NaN outside the standard's heights (the caller says so; :func:`density` raises).
+    """
+    # geodetic height: Bowring's iteration of frames.geodetic_from_greenwich
+    e2 = WGS84_F * (2.0 - WGS84_F)
+    p = np.hypot(x, y)
+    lat = np.arctan2(z, p * (1.0 - e2))
+    for _ in range(5):
+        nn = WGS84_A / np.sqrt(1.0 - e2 * np.sin(lat) ** 2)
+        lat = np.arctan2(z + e2 * nn * np.sin(lat), p)
+    h = (p * np.cos(lat) + z * np.sin(lat) - WGS84_A * np.sqrt(1.0 - e2 * np.sin(lat) ** 2)) / 1000.0
+    if not (h >= 120.0 and h <= 1500.0):  # H_MIN_KM, H_MAX_KM (also NaN)
+        return np.nan
+    col = 0
+    for j in range(1, f0s.shape[0]):  # the F0 nearest to F81, the first on a tie (np.argmin)
+        if abs(f81 - f0s[j]) < abs(f81 - f0s[col]):
+            col = j
+    f0 = f0s[col]
+    k0 = 1.0 + _poly_point(poly, switch, 1, h, col) * (f81 - f0) / f0
+    # the Sun (frames.sun_direction_inertial) and GMST (frames.gmst) of the time
+    n = jd - 2451545.0
+    lon_mean = np.deg2rad(280.460 + 0.9856474 * n)
+    g = np.deg2rad(357.528 + 0.9856003 * n)
+    lam = lon_mean + np.deg2rad(1.915) * np.sin(g) + np.deg2rad(0.020) * np.sin(2 * g)
+    eps = np.deg2rad(23.439 - 4e-7 * n)
+    alpha_s = np.mod(np.arctan2(np.cos(eps) * np.sin(lam), np.cos(lam)), 2 * np.pi)
+    delta_s = np.arcsin(np.sin(eps) * np.sin(lam))
+    tu = (jd - 2451545.0) / 36525.0
+    sec = 67310.54841 + (876600.0 * 3600.0 + 8640184.812866) * tu + 0.093104 * tu**2 - 6.2e-6 * tu**3
+    sidereal = np.mod(sec * (2.0 * np.pi / 86400.0), 2.0 * np.pi)
+    beta = alpha_s - sidereal + phi1[col]
+    rn = np.sqrt(x * x + y * y + z * z)
+    cos_phi = (z * np.sin(delta_s) + np.cos(delta_s) * (x * np.cos(beta) + y * np.sin(beta))) / rn
+    n_exp = n_coef[0] + h * (n_coef[1] + h * n_coef[2])
+    half = np.sqrt(min(max((1.0 + cos_phi) / 2.0, 0.0), 1.0))
+    k1 = _poly_point(poly, switch, 2, h, col) * half**n_exp
+    semi = 0.0
+    for i in range(a_semi.shape[0] - 1, -1, -1):
+        semi = semi * day_of_year + a_semi[i]
+    k2 = _poly_point(poly, switch, 3, h, col) * semi
+    k3 = _poly_point(poly, switch, 4, h, col) * (f107 - f81) / (f81 + abs(f107 - f81))
+    k4 = _poly_point(poly, switch, 5, h, col) * (e5_8[0, col] + kp * (e5_8[1, col] + kp * (e5_8[2, col] + kp * e5_8[3, col])))
+    return rho0 * np.exp(_poly_point(poly, switch, 0, h, col)) * k0 * (1.0 + k1 + k2 + k3 + k4)

@@ -6,7 +6,8 @@ with g the 16×16 geopotential (:mod:`recon.geopotential`), ρ the GOST R 25645.
 density (or any density function; the simulator uses NRLMSIS) and ṙ, relative to the Greenwich
 frame, the velocity relative to the atmosphere rotating with the Earth. The ballistic
 coefficient C_D A / m and the atmosphere indices are constant over one propagation. DOP853
-with dense output gives r(t), v(t) anywhere in the span.
+with dense output gives r(t), v(t) anywhere in the span; without drag or with the GOST density
+(:class:`GostDensity`) the integration and the right-hand side are compiled (numba).
 
 Every orbit object has ``epoch`` (datetime64, UTC), ``t_span`` (s from the epoch) and
 ``state(t_s) -> (r_greenwich_m, v_greenwich_m_s)``.
@@ -28,15 +29,16 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.interpolate import CubicHermiteSpline
 
-from . import geopotential
+from . import atmosphere, dop853, geopotential
+from .atmosphere import density_point
 from .constants import OMEGA_EARTH, OMEGA_EARTH_VECTOR
-from .epochs import as_datetime64, at_seconds, seconds_since
-from .frames import teme_to_greenwich
+from .epochs import as_datetime64, at_seconds, day_of_year, seconds_since
+from .frames import geodetic_from_greenwich, teme_to_greenwich
 from .geopotential import _accel
 
-__all__ = ["DensityFunction", "gost_density_function", "Drag", "acceleration_greenwich", "PropagatedOrbit", "propagate",
-           "Ephemeris", "tle_checksum_ok", "tle_checksum", "TLEOrbit", "MAX_TLE_DISTANCE_DAYS", "TLESequence", "TLEArc",
-           "TLE_SEQUENCE_MODELS", "FIT_WINDOW_S", "FIT_STEP_S", "TLEStateFit", "fit_tle_state"]
+__all__ = ["DensityFunction", "GostDensity", "gost_density_function", "Drag", "acceleration_greenwich", "PropagatedOrbit",
+           "propagate", "MAX_NFEV", "Ephemeris", "tle_checksum_ok", "tle_checksum", "TLEOrbit", "MAX_TLE_DISTANCE_DAYS",
+           "TLESequence", "TLEArc", "TLE_SEQUENCE_MODELS", "FIT_WINDOW_S", "FIT_STEP_S", "TLEStateFit", "fit_tle_state"]
 
 MAX_TLE_DISTANCE_DAYS = 5.0
 """Farthest a time may lie from the epoch of the TLE that gives its orbit [d]: SGP4's usual
@@ -48,20 +50,76 @@ DensityFunction = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """(r_greenwich_m (..., 3), times datetime64 (...)) -> density kg/m³."""
 
 
-def gost_density_function(epoch, t_span_s, override: dict | None = None) -> DensityFunction:
-    """GOST density with the indices of the dates (constant per UTC day of the lagged time)."""
-    from . import atmosphere, spaceweather
+class GostDensity:
+    """GOST density with the indices of the dates (constant per UTC day of the lagged time): a
+    :data:`DensityFunction`, ``rho(r_greenwich_m, times)``, which :func:`propagate` also evaluates in
+    compiled code at every right-hand side (:func:`recon.atmosphere.density_point`, the same
+    arithmetic) with the indices of its span tabulated once (:meth:`index_table`).
 
-    def rho(r, times):
-        return atmosphere.density(r, times, spaceweather.gost_indices(times, override))
+    Parameters
+    ----------
+    override : dict, optional
+        Fixed indices replacing the historical ones (:func:`recon.spaceweather.gost_indices`).
+    """
+
+    def __init__(self, override: dict | None = None):
+        self.override = dict(override) if override else None
+
+    def __call__(self, r, times):
+        from . import spaceweather
+
+        return atmosphere.density(r, times, spaceweather.gost_indices(times, self.override))
+
+    def index_table(self, epoch, lo_s, hi_s):
+        """The indices over [lo_s, hi_s] (s from ``epoch``) as pieces on which they are constant.
+
+        They change only where the lagged time of F10.7/F81 or of Kp crosses a UTC midnight; the
+        day of the year, continuous within a year, restarts at a new year.
+
+        Returns
+        -------
+        breaks_s : ndarray, shape (m + 1,)
+            Piece boundaries [s from ``epoch``], increasing, from ``lo_s`` to ``hi_s``; a time on
+            a boundary belongs to the later piece, as a time at midnight to the new day.
+        values : ndarray, shape (m, 4)
+            F10.7 [sfu], F81 [sfu], Kp and the day of the year less t/86400 s (so that the day of
+            the year at t is ``values[i, 3] + t / 86400``), per piece.
+        """
+        from . import spaceweather
+
+        epoch = as_datetime64(epoch)
+        lo_s, hi_s = float(min(lo_s, hi_s)), float(max(lo_s, hi_s))
+        lo_t, hi_t = at_seconds(lo_s, epoch), at_seconds(hi_s, epoch)
+        one_day = np.timedelta64(1, "D")
+        days = np.arange((lo_t - 2 * one_day).astype("datetime64[D]"), hi_t.astype("datetime64[D]") + 2 * one_day,
+                         one_day).astype("datetime64[ns]")
+        lags = [np.timedelta64(int(lag * 86400e9), "ns") for lag in (spaceweather.F107_LAG_DAYS, spaceweather.KP_LAG_DAYS)]
+        years = np.arange(lo_t.astype("datetime64[Y]") + 1, hi_t.astype("datetime64[Y]") + 2).astype("datetime64[ns]")
+        inner = np.unique(seconds_since(np.concatenate([days + lags[0], days + lags[1], years]), epoch))
+        breaks = np.concatenate([[lo_s], inner[(inner > lo_s) & (inner < hi_s)], [hi_s]])
+        mid = 0.5 * (breaks[1:] + breaks[:-1])
+        times = at_seconds(mid, epoch)
+        ind = spaceweather.gost_indices(times, self.override)
+        f107, f81, kp = (np.broadcast_to(np.asarray(x, float), mid.shape) for x in (ind.f107, ind.f81, ind.kp))
+        atmosphere.f0_column(f81), atmosphere.kp_factor(kp, 0)  # their range checks (the compiled code has none)
+        values = np.stack([f107, f81, kp, day_of_year(times) - mid / 86400.0], axis=-1)
+        return breaks, np.ascontiguousarray(values)
+
+
+def gost_density_function(epoch, t_span_s, override: dict | None = None) -> GostDensity:
+    """GOST density with the indices of the dates (constant per UTC day of the lagged time), a
+    :class:`GostDensity`; raises at once when the space-weather file does not cover ``t_span_s``
+    (s from ``epoch``) and no ``override`` replaces its indices."""
+    from . import spaceweather
 
     spaceweather.gost_indices(at_seconds(np.array(t_span_s, float), epoch), override)  # fail early
-    return rho
+    return GostDensity(override)
 
 
 @dataclass
 class Drag:
-    """Drag parameters: ballistic coefficient C_D A / m [m²/kg] and a density function."""
+    """Drag parameters: ballistic coefficient C_D A / m [m²/kg] and a density function (a
+    :class:`GostDensity` is evaluated in compiled code by :func:`propagate`)."""
 
     ballistic_m2_kg: float
     density: DensityFunction
@@ -75,6 +133,307 @@ def acceleration_greenwich(t_s, r, v, epoch, field: geopotential.GravityField, d
         rho = drag.density(r, at_seconds(t_s, epoch))
         a = a - 0.5 * drag.ballistic_m2_kg * float(rho) * np.linalg.norm(v) * v
     return a
+
+
+# ------------------------------------------------------------------- compiled propagation
+_RHO_NONE, _RHO_TABLE, _RHO_GOST = 0, 1, 2  # density of the compiled rhs: none; ρ(t) tabulated; GOST at the position
+_J2000 = np.datetime64("2000-01-01T12:00:00", "ns")
+# the attitude integrator's DOP853 tableau, step control and compiled helpers (recon.dop853), shared
+_B, _C, _D, _E3, _E5 = dop853._B, dop853._C, dop853._D, dop853._E3, dop853._E5
+N_STAGES, N_STAGES_EXTENDED, N_DENSE = dop853.N_STAGES, dop853.N_STAGES_EXTENDED, dop853.N_DENSE
+SAFETY, MIN_FACTOR, MAX_FACTOR, ERROR_EXPONENT = dop853.SAFETY, dop853.MIN_FACTOR, dop853.MAX_FACTOR, dop853.ERROR_EXPONENT
+_combine, _rms_scaled, _stage_state = dop853._combine, dop853._rms_scaled, dop853._stage_state
+_OUT_OF_RANGE = 4  # status of _dop853_orbit beyond dop853's: the GOST density undefined at a stage's height
+MAX_NFEV = 20_000_000
+"""Right-hand-side evaluations after which a compiled propagation stops (a 5-day arc with drag takes
+≈ 25 000 at rtol 1e-9; the cap only keeps a runaway from running for ever)."""
+
+
+@numba.njit(cache=True)
+def _orbit_rhs(t, y, out, c, s, gm, radius, degrees, ballistic, rho_mode, rho_t0, rho_dt, log_rho, days0, breaks, pieces,
+               gost):
+    """§1a right-hand side of several Greenwich states stacked in ``y`` (6 each) into ``out``:
+    trajectory k with the geopotential to ``degrees[k]`` and drag ``ballistic[k]`` · ρ, where ρ is
+
+    * ``_RHO_NONE``: 0;
+    * ``_RHO_TABLE``: a function of time alone, interpolated in log ρ tabulated every ``rho_dt``
+      from ``rho_t0`` along a reference path (the state fit: its trajectories stay within
+      kilometres of SGP4's, where ρ changes by a few per cent of a small force);
+    * ``_RHO_GOST``: GOST at each trajectory's own position (:func:`recon.atmosphere.density_point`),
+      the indices and day of the year from the constant pieces ``breaks``, ``pieces``
+      (:meth:`GostDensity.index_table`), the Julian date from ``days0``, the days from J2000 to t = 0.
+
+    Returns False when the GOST density is undefined (a height outside 120–1500 km), else True."""
+    rho = 0.0
+    if rho_mode == _RHO_TABLE:
+        x = (t - rho_t0) / rho_dt
+        i = min(max(int(np.floor(x)), 0), log_rho.size - 2)
+        f = min(max(x - i, 0.0), 1.0)
+        rho = np.exp(log_rho[i] + f * (log_rho[i + 1] - log_rho[i]))
+    jd = 0.0
+    piece = 0
+    if rho_mode == _RHO_GOST:
+        jd = 2451545.0 + (days0 + t / 86400.0)  # as epochs.julian_date of the time
+        piece = min(max(np.searchsorted(breaks, t, side="right") - 1, 0), pieces.shape[0] - 1)
+    w = OMEGA_EARTH
+    for k in range(y.size // 6):
+        r, v = y[6 * k:6 * k + 3], y[6 * k + 3:6 * k + 6]
+        a = _accel(r, c, s, gm, radius, degrees[k])
+        speed = np.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2)
+        if rho_mode == _RHO_GOST and ballistic[k] != 0.0:
+            day = pieces[piece, 3] + t / 86400.0
+            rho = density_point(r[0], r[1], r[2], jd, day, pieces[piece, 0], pieces[piece, 1], pieces[piece, 2], gost[0],
+                                gost[1], gost[2], gost[3], gost[4], gost[5], gost[6], gost[7])
+            if rho != rho:
+                return False
+        d = 0.5 * ballistic[k] * rho * speed
+        out[6 * k:6 * k + 3] = v
+        # rotating frame: −2 ω × v − ω × (ω × r) with ω along z
+        out[6 * k + 3] = a[0] + 2.0 * w * v[1] + w * w * r[0] - d * v[0]
+        out[6 * k + 4] = a[1] - 2.0 * w * v[0] + w * w * r[1] - d * v[1]
+        out[6 * k + 5] = a[2] - d * v[2]
+    return True
+
+
+@numba.njit(cache=True)
+def _dop853_orbit(t0, t1, y0, rtol, atol, max_step, max_nfev, c, s, gm, radius, degrees, ballistic, rho_mode, rho_t0,
+                  rho_dt, log_rho, days0, breaks, pieces, gost):
+    """DOP853 of :func:`_orbit_rhs` from (t0, y0) to t1 ≠ t0 (either direction), all compiled: the
+    method, step control and dense output of :func:`recon.dop853.integrate` (scipy's DOP853), with
+    the orbit's right-hand side in place of the attitude's.
+
+    Returns
+    -------
+    (status, n_steps, ts, y_old, coeffs, nfev, t_at, y_at)
+        As :func:`recon.dop853.integrate` (``status`` one of its codes or ``_OUT_OF_RANGE``), with
+        the state ``y_at`` where it stopped (for an undefined density: the stage's time and state).
+    """
+    n = y0.shape[0]
+    direction = 1.0 if t1 > t0 else -1.0
+    k = np.empty((N_STAGES_EXTENDED, n))
+    ys = np.empty(n)
+    y_new = np.empty(n)
+    err5 = np.empty(n)
+    err3 = np.empty(n)
+    scale = np.empty(n)
+    cap = 64
+    ts = np.empty(cap + 1)
+    y_old = np.empty((cap, n))
+    coeffs = np.empty((cap, N_DENSE, n))
+    t = t0
+    y = y0.copy()
+    f = np.empty(n)
+    ts[0] = t0
+    n_steps = 0
+    nfev = 1
+    if not _orbit_rhs(t, y, f, c, s, gm, radius, degrees, ballistic, rho_mode, rho_t0, rho_dt, log_rho, days0, breaks,
+                      pieces, gost):
+        return _OUT_OF_RANGE, 0, ts[:1].copy(), y_old[:0].copy(), coeffs[:0].copy(), nfev, t, y.copy()
+    if not np.all(np.isfinite(f)):
+        return dop853.NON_FINITE, 0, ts[:1].copy(), y_old[:0].copy(), coeffs[:0].copy(), nfev, t, y.copy()
+
+    # initial step: scipy's select_initial_step (Hairer–Nørsett–Wanner II.4)
+    interval = abs(t1 - t0)
+    for i in range(n):
+        scale[i] = atol[i] + abs(y[i]) * rtol
+    d0 = _rms_scaled(y, scale)
+    d1 = _rms_scaled(f, scale)
+    h0 = 1e-6 if (d0 < 1e-5 or d1 < 1e-5) else 0.01 * d0 / d1
+    h0 = min(h0, interval)
+    for i in range(n):
+        ys[i] = y[i] + h0 * direction * f[i]
+    nfev += 1
+    if not _orbit_rhs(t + h0 * direction, ys, k[1], c, s, gm, radius, degrees, ballistic, rho_mode, rho_t0, rho_dt,
+                      log_rho, days0, breaks, pieces, gost):
+        return _OUT_OF_RANGE, 0, ts[:1].copy(), y_old[:0].copy(), coeffs[:0].copy(), nfev, t + h0 * direction, ys.copy()
+    for i in range(n):
+        scale[i] = (k[1, i] - f[i]) / scale[i]  # reuse: (f1 − f0)/scale
+    d2 = np.sqrt(np.sum(scale * scale) / n) / h0
+    if d1 <= 1e-15 and d2 <= 1e-15:
+        h1 = max(1e-6, h0 * 1e-3)
+    else:
+        h1 = (0.01 / max(d1, d2)) ** (1.0 / 8.0)
+    h_abs = min(100.0 * h0, h1, interval, max_step)
+
+    status = dop853.OK
+    t_fail = t
+    while True:
+        min_step = 10.0 * abs(np.nextafter(t, direction * np.inf) - t)
+        if h_abs > max_step:
+            h_abs = max_step
+        elif h_abs < min_step:
+            h_abs = min_step
+        rejected = False
+        err_nan = False
+        while True:
+            if h_abs != h_abs or h_abs < min_step:  # step control gave up (NaN errors drove it there, or stiffness)
+                status = dop853.NON_FINITE if (err_nan or h_abs != h_abs) else dop853.TOO_SMALL_STEP
+                break
+            h = h_abs * direction
+            t_new = t + h
+            if direction * (t_new - t1) > 0:
+                t_new = t1
+            h = t_new - t
+            h_abs = abs(h)
+            k[0] = f
+            for st in range(1, N_STAGES + 1):
+                if nfev >= max_nfev:
+                    status = dop853.NFEV_CAP
+                    break
+                if st < N_STAGES:
+                    _stage_state(y, k, h, st, ys)
+                    t_st = t + _C[st] * h
+                else:  # stage 12: f at the new point (FSAL)
+                    _combine(k, _B, N_STAGES, ys)
+                    for i in range(n):
+                        ys[i] = y[i] + h * ys[i]
+                    y_new[:] = ys
+                    t_st = t + h
+                nfev += 1
+                if not _orbit_rhs(t_st, ys, k[st], c, s, gm, radius, degrees, ballistic, rho_mode, rho_t0, rho_dt,
+                                  log_rho, days0, breaks, pieces, gost):
+                    status, t_fail = _OUT_OF_RANGE, t_st
+                    break
+            if status != dop853.OK:
+                break
+            # scipy's DOP853._estimate_error_norm
+            _combine(k, _E5, N_STAGES + 1, err5)
+            _combine(k, _E3, N_STAGES + 1, err3)
+            e5 = 0.0
+            e3 = 0.0
+            for i in range(n):
+                sc_i = atol[i] + max(abs(y[i]), abs(y_new[i])) * rtol
+                e5 += (err5[i] / sc_i) ** 2
+                e3 += (err3[i] / sc_i) ** 2
+            if e5 == 0.0 and e3 == 0.0:
+                err = 0.0
+            else:
+                err = h_abs * e5 / np.sqrt((e5 + 0.01 * e3) * n)
+            if err < 1.0:
+                factor = MAX_FACTOR if err == 0.0 else min(MAX_FACTOR, SAFETY * err**ERROR_EXPONENT)
+                if rejected:
+                    factor = min(1.0, factor)
+                h_abs *= factor
+                break
+            # rejected (also a NaN error: the factor is then MIN_FACTOR, as Python's max(0.2, nan))
+            err_nan = err != err
+            factor = SAFETY * err**ERROR_EXPONENT
+            if not factor > MIN_FACTOR:
+                factor = MIN_FACTOR
+            h_abs *= factor
+            rejected = True
+        if status != dop853.OK:
+            break
+
+        # dense output: three more stages, then the coefficient rows (scipy's _dense_output_impl)
+        for st in range(N_STAGES + 1, N_STAGES_EXTENDED):
+            _stage_state(y, k, h, st, ys)
+            nfev += 1
+            if not _orbit_rhs(t + _C[st] * h, ys, k[st], c, s, gm, radius, degrees, ballistic, rho_mode, rho_t0, rho_dt,
+                              log_rho, days0, breaks, pieces, gost):
+                status, t_fail = _OUT_OF_RANGE, t + _C[st] * h
+                break
+        if status != dop853.OK:
+            break
+        if n_steps == cap:  # grow the per-step storage geometrically
+            cap *= 2
+            ts2 = np.empty(cap + 1)
+            ts2[:n_steps + 1] = ts[:n_steps + 1]
+            y2 = np.empty((cap, n))
+            y2[:n_steps] = y_old[:n_steps]
+            c2 = np.empty((cap, N_DENSE, n))
+            c2[:n_steps] = coeffs[:n_steps]
+            ts, y_old, coeffs = ts2, y2, c2
+        cf = coeffs[n_steps]
+        for i in range(n):
+            dy = y_new[i] - y[i]
+            f_old = k[0, i]
+            cf[0, i] = dy
+            cf[1, i] = h * f_old - dy
+            cf[2, i] = 2.0 * dy - h * (k[N_STAGES, i] + f_old)
+            y_old[n_steps, i] = y[i]
+        for r in range(N_DENSE - 3):
+            row = cf[3 + r]
+            _combine(k, _D[r], N_STAGES_EXTENDED, row)
+            for i in range(n):
+                row[i] *= h
+        if not np.all(np.isfinite(cf)):
+            status = dop853.NON_FINITE
+            break
+        n_steps += 1
+        ts[n_steps] = t_new
+        t = t_new
+        y[:] = y_new
+        f[:] = k[N_STAGES]
+        if direction * (t - t1) >= 0:
+            break
+    t_at = t
+    y_at = y.copy()
+    if status == _OUT_OF_RANGE:  # where the density failed: the stage's time and state
+        t_at = t_fail
+        y_at = ys.copy()
+    return status, n_steps, ts[:n_steps + 1].copy(), y_old[:n_steps].copy(), coeffs[:n_steps].copy(), nfev, t_at, y_at
+
+
+def _integrate_compiled(y0, t0_s, t1_s, *, field, degrees, ballistic_m2_kg, rtol, atol, max_step=np.inf, density=None,
+                        epoch=None, rho_table=None):
+    """Integrate stacked Greenwich states (6 each) by :func:`_dop853_orbit`.
+
+    Parameters
+    ----------
+    y0 : ndarray, shape (6 K,)
+    t0_s, t1_s : float
+        From, to [s from ``epoch``], t1 ≠ t0.
+    field : GravityField
+    degrees : sequence of int, length K
+        Geopotential degree of each trajectory.
+    ballistic_m2_kg : sequence of float, length K
+        C_D S / m of each trajectory (0: no drag).
+    rtol, atol : float
+    max_step : float
+    density : GostDensity, optional
+        The GOST density at each trajectory's position (needs ``epoch``).
+    rho_table : (t0_s, dt_s, log_rho), optional
+        Instead, ρ(t) interpolated in a table of log ρ every dt_s from t0_s.
+
+    Returns
+    -------
+    (dop853.DenseSolution, nfev)
+
+    Raises
+    ------
+    RuntimeError
+        When the integration cannot finish (naming the time reached and, for the density, the height).
+    """
+    y0 = np.ascontiguousarray(y0, dtype=np.float64)
+    t0_s, t1_s = float(t0_s), float(t1_s)
+    if t1_s == t0_s:
+        raise ValueError("a propagation needs a nonzero duration")
+    ballistic = np.ascontiguousarray(ballistic_m2_kg, dtype=np.float64)
+    log_rho, breaks, pieces, days0, rho_t0, rho_dt = np.zeros(2), np.zeros(2), np.zeros((1, 4)), 0.0, 0.0, 1.0
+    mode = _RHO_NONE
+    if rho_table is not None and np.any(ballistic != 0.0):
+        mode = _RHO_TABLE
+        rho_t0, rho_dt, log_rho = float(rho_table[0]), float(rho_table[1]), np.ascontiguousarray(rho_table[2], np.float64)
+    elif density is not None and np.any(ballistic != 0.0):
+        mode = _RHO_GOST
+        breaks, pieces = density.index_table(epoch, t0_s, t1_s)
+        days0 = float((as_datetime64(epoch) - _J2000) / np.timedelta64(1, "D"))
+    atol_v = np.full(y0.shape, float(atol))
+    out = _dop853_orbit(t0_s, t1_s, y0, float(rtol), atol_v, float(max_step), MAX_NFEV, field.c, field.s, field.gm,
+                        field.radius, np.ascontiguousarray(degrees, dtype=np.int64), ballistic, mode, rho_t0, rho_dt,
+                        log_rho, days0, np.ascontiguousarray(breaks, np.float64), pieces, atmosphere.compiled_tables())
+    status, _, ts, y_old, coeffs, nfev, t_at, y_at = out
+    if status == _OUT_OF_RANGE:
+        h_km = float(geodetic_from_greenwich(y_at[:3])[2]) / 1e3
+        raise RuntimeError(f"orbit propagation failed: GOST R 25645.166-2004 is defined for heights "
+                           f"{atmosphere.H_MIN_KM:g}–{atmosphere.H_MAX_KM:g} km; got {h_km:.2f} km at t = {t_at:.1f} s")
+    if status != dop853.OK:
+        why = {dop853.TOO_SMALL_STEP: "required step size is less than spacing between numbers",
+               dop853.NFEV_CAP: f"more than {MAX_NFEV} right-hand-side evaluations",
+               dop853.NON_FINITE: "non-finite derivatives"}.get(status, f"status {status}")
+        raise RuntimeError(f"orbit propagation stopped at t = {t_at:.1f} s of {t0_s:g}…{t1_s:g} s: {why}")
+    return dop853.DenseSolution(ts, y_old, coeffs), int(nfev)
 
 
 @dataclass
@@ -99,6 +458,12 @@ def propagate(r0_greenwich_m, v0_greenwich_m_s, epoch, duration_s, *, field=None
               rtol=1e-11, atol=1e-4, max_step=np.inf) -> PropagatedOrbit:
     """Integrate the centre-of-mass motion from a Greenwich state at ``epoch`` for ``duration_s``.
 
+    Without drag or with the GOST density (:class:`GostDensity`) the whole integration is
+    compiled (:func:`_dop853_orbit`: scipy's DOP853, its control and dense output, around the
+    same right-hand side in compiled code; ≈ 1 µs per evaluation instead of ≈ 1 ms of numpy for
+    the density); any other density function (NRLMSIS, the simulator's truth) is integrated by
+    scipy's ``solve_ivp`` DOP853 around :func:`acceleration_greenwich`.
+
     Raises ``RuntimeError`` (naming the time reached) if the integrator cannot finish, e.g. when
     the orbit decays below the atmosphere model's range.
     """
@@ -109,6 +474,12 @@ def propagate(r0_greenwich_m, v0_greenwich_m_s, epoch, duration_s, *, field=None
         raise ValueError(f"initial state must be 6 finite numbers, got {y0}")
     if np.linalg.norm(y0[:3]) < field.radius + 100e3:
         raise ValueError(f"initial radius {np.linalg.norm(y0[:3]):.0f} m is below 100 km altitude")
+    ballistic = float(drag.ballistic_m2_kg) if drag is not None else 0.0
+    if not ballistic or isinstance(drag.density, GostDensity):
+        sol, nfev = _integrate_compiled(y0, 0.0, float(duration_s), field=field, degrees=[field.degree],
+                                        ballistic_m2_kg=[ballistic], rtol=rtol, atol=atol, max_step=max_step,
+                                        density=drag.density if ballistic else None, epoch=epoch)
+        return PropagatedOrbit(epoch, (0.0, float(duration_s)), sol, nfev)
 
     def rhs(t, y):
         return np.concatenate([y[3:], acceleration_greenwich(t, y[:3], y[3:], epoch, field, drag)])
@@ -217,31 +588,6 @@ _FIT_DENSITY_STEP_S = 60.0  # spacing of the fit's density table along the SGP4 
 _FIT_DELTA = np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3, 1e-2])  # finite-difference steps: m, m/s, drag scale
 
 
-@numba.njit(cache=True)
-def _fit_rhs(t, y, c, s, gm, radius, degrees, ballistic, rho_t0, rho_dt, log_rho):
-    """§1a right-hand side of several Greenwich states stacked in ``y`` (6 each), trajectory k
-    with the geopotential to ``degrees[k]`` and drag ``ballistic[k]`` · ρ(t): the density as a
-    function of time alone, interpolated in a table along a reference path (the fit's trajectories
-    stay within kilometres of SGP4's, where ρ changes by a few per cent of a small force)."""
-    x = (t - rho_t0) / rho_dt
-    i = min(max(int(np.floor(x)), 0), log_rho.size - 2)
-    f = min(max(x - i, 0.0), 1.0)
-    rho = np.exp(log_rho[i] + f * (log_rho[i + 1] - log_rho[i]))
-    w = OMEGA_EARTH
-    out = np.empty_like(y)
-    for k in range(y.size // 6):
-        r, v = y[6 * k:6 * k + 3], y[6 * k + 3:6 * k + 6]
-        a = _accel(r, c, s, gm, radius, degrees[k])
-        speed = np.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2)
-        d = 0.5 * ballistic[k] * rho * speed
-        out[6 * k:6 * k + 3] = v
-        # rotating frame: −2 ω × v − ω × (ω × r) with ω along z
-        out[6 * k + 3] = a[0] + 2.0 * w * v[1] + w * w * r[0] - d * v[0]
-        out[6 * k + 4] = a[1] - 2.0 * w * v[0] + w * w * r[1] - d * v[1]
-        out[6 * k + 5] = a[2] - d * v[2]
-    return out
-
-
 @dataclass(frozen=True)
 class TLEStateFit:
     """An initial state fitted to a set's SGP4 ephemeris (:func:`fit_tle_state`)."""
@@ -270,10 +616,11 @@ def fit_tle_state(tle: TLEOrbit, t0_s, epoch, *, window_s=FIT_WINDOW_S, step_s=F
     around the epoch, the arc integrated forwards and backwards from it. Only the TLE is used.
 
     The fit's own propagation is the §1a model with the full ``field`` and, to keep the cost at a
-    few density evaluations, the drag's density tabulated in time along the SGP4 ephemeris; the
-    partials are finite differences with the geopotential to ``partials_degree`` only. The
-    nominal and the perturbed trajectories are integrated together (one right-hand side in
-    compiled code for all), so an iteration costs about one propagation of the window.
+    few density evaluations, the drag's density tabulated in time along the SGP4 ephemeris
+    (``_RHO_TABLE`` of :func:`_orbit_rhs`); the partials are finite differences with the
+    geopotential to ``partials_degree`` only. The nominal and the perturbed trajectories are
+    integrated together (one compiled DOP853, :func:`_dop853_orbit`, for all), so an iteration
+    costs about one propagation of the window.
 
     Parameters
     ----------
@@ -350,13 +697,12 @@ def fit_tle_state(tle: TLEOrbit, t0_s, epoch, *, window_s=FIT_WINDOW_S, step_s=F
         for m, t_end in ((fwd, hi), (back, lo)):
             if not m.any() or t_end == 0.0:
                 continue
-            order = slice(None) if t_end > 0 else slice(None, None, -1)  # outwards from the epoch
-            sol = solve_ivp(_fit_rhs, (0.0, t_end), y0, method="DOP853", rtol=rtol, atol=atol, t_eval=ages[m][order],
-                            args=(field.c, field.s, field.gm, field.radius, degrees[:len(states)], bc, rho_t0,
-                                  _FIT_DENSITY_STEP_S, log_rho))
-            if sol.status != 0:
-                raise RuntimeError(f"TLE state fit: propagation failed: {sol.message}")
-            out[:, m] = sol.y.reshape(len(states), 6, -1)[:, :3, order].transpose(0, 2, 1)
+            try:
+                sol, _ = _integrate_compiled(y0, 0.0, t_end, field=field, degrees=degrees[:len(states)], ballistic_m2_kg=bc,
+                                             rtol=rtol, atol=atol, rho_table=(rho_t0, _FIT_DENSITY_STEP_S, log_rho))
+            except RuntimeError as exc:
+                raise RuntimeError(f"TLE state fit: {exc}") from exc
+            out[:, m] = sol.at(ages[m]).reshape(-1, len(states), 6)[:, :, :3].transpose(1, 0, 2)
         return out
 
     iterations, cost, best, jac, dx = 0, np.inf, x.copy(), None, None
@@ -505,8 +851,8 @@ class TLESequence:
         Name of the density model in :attr:`description` (e.g. ``"GOST"``).
     rtol, atol : float
         DOP853 tolerances of the arcs (and of the fits): 1e-9 and 1e-3 m stay within 0.03 m of
-        rtol 1e-11 over 12 h (far below a TLE's kilometre) for a third fewer density evaluations,
-        which are the cost.
+        rtol 1e-11 over 12 h (far below a TLE's kilometre) for a third fewer right-hand-side
+        evaluations.
     fit_window_s : (float, float)
         ``fitted``: the span of each set's SGP4 positions fitted [s from the set's epoch].
     fit_drag : bool

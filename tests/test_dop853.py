@@ -146,6 +146,28 @@ def test_backward_subset_of_columns_and_no_environment(env):
     assert dy < 1e-9 and ds < 1e-8
 
 
+def test_state_sensitivity_is_state_and_the_carried_columns(env):
+    """One dense evaluation for the estimators: q, ω and only the integrated columns of S, in order."""
+    w0 = np.deg2rad([0.3, 0.05, -0.08])
+    free = np.zeros(integrate.N_Z, bool)
+    free[[0, 1, 2, 3, 4, 5, 7, 9, 15]] = True
+    t = np.linspace(100.0, 3000.0, 7)
+    for cols in (free, None):
+        sol = integrate.integrate_attitude(BODY, env, 100.0, Q0, w0, THETA, 3000.0, columns=cols)
+        q, w, s = sol.state_sensitivity(t)
+        q_ref, w_ref = sol.state(t)
+        np.testing.assert_array_equal(q, q_ref)
+        np.testing.assert_array_equal(w, w_ref)
+        np.testing.assert_array_equal(s, sol.sensitivity(t)[..., free if cols is not None else slice(None)])
+        q1, w1, s1 = sol.state_sensitivity(1234.5)  # one time
+        assert q1.shape == (4,) and w1.shape == (3,) and s1.shape == s.shape[1:]
+        assert sol.state_sensitivity(np.array([500.0]))[2].shape == (1,) + s.shape[1:]
+        assert sol.state_sensitivity(np.zeros(0) + 500.0)[2].shape == (0,) + s.shape[1:]  # no times
+    no_s = integrate.integrate_attitude(BODY, env, 100.0, Q0, w0, THETA, 3000.0, sensitivities=False)
+    with pytest.raises(ValueError, match="without variational"):
+        no_s.state_sensitivity(t)
+
+
 class _DuckEnvironment:
     """An environment the compiled path cannot read (no spline): integrate_attitude uses scipy."""
 

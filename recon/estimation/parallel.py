@@ -29,8 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ADDRESS_VARIABLE", "CONNECT_TIMEOUT_S", "CACHE_VERSION", "PARTIAL_DIR", "client", "preload", "default_workers",
-           "segment_ranges", "digest", "code_digest", "dataset_digest", "PartialStore", "run_segments", "serve"]
+__all__ = ["ADDRESS_VARIABLE", "CONNECT_TIMEOUT_S", "CACHE_VERSION", "PARTIAL_DIR", "LOCAL_CLUSTER_CONFIG", "client", "preload",
+           "default_workers", "segment_ranges", "digest", "code_digest", "dataset_digest", "PartialStore", "run_segments",
+           "serve"]
 
 #: The environment variable naming an existing scheduler (``tcp://host:port``).
 ADDRESS_VARIABLE = "DASK_SCHEDULER_ADDRESS"
@@ -40,6 +41,12 @@ CONNECT_TIMEOUT_S = 20.0
 CACHE_VERSION = 1
 #: Folder of the partial results inside an output directory.
 PARTIAL_DIR = ".partial"
+#: dask settings of the local clusters started here. dask's nanny gives its workers
+#: ``MALLOC_TRIM_THRESHOLD_=65536``; setting it also switches off glibc's dynamic mmap threshold,
+#: so that every numpy temporary above 128 KiB (the fits' Jacobians) is mapped and unmapped
+#: afresh: the whole-flight batch LSQ took 20 % longer on a worker than in one process (9 s of
+#: page faults, measured). The workers keep glibc's defaults, as the process that starts them.
+LOCAL_CLUSTER_CONFIG = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 
 
 def _reduce_tle_orbit(orbit):
@@ -109,7 +116,7 @@ def client(address=None, *, n_workers=None, timeout_s=CONNECT_TIMEOUT_S):
         # processes, not threads: the fits hold the GIL between their compiled kernels. dask's own
         # ``scheduler-address`` setting (which it may have read from the environment) is ignored here:
         # this branch is the local cluster, and the client owns it (closing it closes the cluster)
-        with dask.config.set({"scheduler-address": None}):
+        with dask.config.set({"scheduler-address": None, **LOCAL_CLUSTER_CONFIG}):
             c = Client(n_workers=int(n_workers or default_workers()), threads_per_worker=1, processes=True,
                        dashboard_address=None)
     preload(c)
@@ -344,14 +351,16 @@ def serve(n_workers=None, address_file=None, *, poll_s=1.0):
     import signal
     import time
 
+    import dask
     from distributed import LocalCluster
 
     parent = os.getppid()
     stop = []
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
         signal.signal(sig, lambda *_: stop.append(True))
-    cluster = LocalCluster(n_workers=int(n_workers or default_workers()), threads_per_worker=1, processes=True,
-                           dashboard_address=None)
+    with dask.config.set(LOCAL_CLUSTER_CONFIG):
+        cluster = LocalCluster(n_workers=int(n_workers or default_workers()), threads_per_worker=1, processes=True,
+                               dashboard_address=None)
     address = cluster.scheduler_address
     path = Path(address_file) if address_file else None
     try:
