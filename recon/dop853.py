@@ -539,6 +539,38 @@ def _norm3(y):
 
 
 @njit(cache=True)
+def _error_norm(k, y, y_new, atol, rtol, h_abs, err5, err3):
+    """scipy's DOP853._estimate_error_norm: the 5th- and 3rd-order estimates combined (Hairer),
+    RMS over the components, scale atol + rtol·max(|y|, |y_new|); 1 is the tolerance."""
+    _combine(k, _E5, N_STAGES + 1, err5)
+    _combine(k, _E3, N_STAGES + 1, err3)
+    n = y.shape[0]
+    e5 = 0.0
+    e3 = 0.0
+    for i in range(n):
+        sc_i = atol[i] + max(abs(y[i]), abs(y_new[i])) * rtol
+        e5 += (err5[i] / sc_i) ** 2
+        e3 += (err3[i] / sc_i) ** 2
+    if e5 == 0.0 and e3 == 0.0:
+        return 0.0
+    return h_abs * e5 / np.sqrt((e5 + 0.01 * e3) * n)
+
+
+@njit(cache=True)
+def _step_factor(err, rejected):
+    """scipy's step-size factor after an error norm ``err``: the step is accepted when err < 1 (then
+    at most 1 after a rejection in the same step), else shrunk, at least by MIN_FACTOR (also for a
+    NaN error, as Python's max(0.2, nan) in scipy)."""
+    if err < 1.0:
+        factor = MAX_FACTOR if err == 0.0 else min(MAX_FACTOR, SAFETY * err**ERROR_EXPONENT)
+        return min(1.0, factor) if rejected else factor
+    factor = SAFETY * err**ERROR_EXPONENT
+    if not factor > MIN_FACTOR:
+        factor = MIN_FACTOR
+    return factor
+
+
+@njit(cache=True)
 def integrate(t0, t1, y0, rtol, atol, max_step, max_nfev, theta, inertia, gm, flags, sx, sc, nc, th_cols, th_pos):
     """DOP853 from (t0, y0) to t1 (either direction), all compiled.
 
@@ -666,31 +698,11 @@ def integrate(t0, t1, y0, rtol, atol, max_step, max_nfev, theta, inertia, gm, fl
             if nfev > max_nfev:
                 return _done(NFEV_CAP, n_steps, ts, y_old, coeffs, nfev, t + h, _norm3(y_new))
             _rhs(t + h, y_new, k[N_STAGES], theta, inertia, gm, flags, sx, sc, ws, am, bm, nc, th_cols, th_pos)
-            # scipy's DOP853._estimate_error_norm
-            _combine(k, _E5, N_STAGES + 1, err5)
-            _combine(k, _E3, N_STAGES + 1, err3)
-            e5 = 0.0
-            e3 = 0.0
-            for i in range(n):
-                sc_i = atol[i] + max(abs(y[i]), abs(y_new[i])) * rtol
-                e5 += (err5[i] / sc_i) ** 2
-                e3 += (err3[i] / sc_i) ** 2
-            if e5 == 0.0 and e3 == 0.0:
-                err = 0.0
-            else:
-                err = h_abs * e5 / np.sqrt((e5 + 0.01 * e3) * n)
+            err = _error_norm(k, y, y_new, atol, rtol, h_abs, err5, err3)
+            h_abs *= _step_factor(err, rejected)
             if err < 1.0:
-                factor = MAX_FACTOR if err == 0.0 else min(MAX_FACTOR, SAFETY * err**ERROR_EXPONENT)
-                if rejected:
-                    factor = min(1.0, factor)
-                h_abs *= factor
                 break
-            # rejected (also a NaN error: the factor is then MIN_FACTOR, as Python's max(0.2, nan))
-            err_nan = err != err
-            factor = SAFETY * err**ERROR_EXPONENT
-            if not factor > MIN_FACTOR:
-                factor = MIN_FACTOR
-            h_abs *= factor
+            err_nan = err != err  # a NaN error is a rejection too (its factor MIN_FACTOR)
             rejected = True
 
         # dense output: three more stages, then the coefficient rows (scipy's _dense_output_impl)

@@ -5,7 +5,7 @@
 with g the 16×16 geopotential (:mod:`recon.geopotential`), ρ the GOST R 25645.166-2004
 density (or any density function; the simulator uses NRLMSIS) and ṙ, relative to the Greenwich
 frame, the velocity relative to the atmosphere rotating with the Earth. The ballistic
-coefficient C_D A / m and the atmosphere indices are constant over one propagation. DOP853
+coefficient C_D A / m is constant over one propagation, the atmosphere indices are each date's. DOP853
 with dense output gives r(t), v(t) anywhere in the span; without drag or with the GOST density
 (:class:`GostDensity`) the integration and the right-hand side are compiled (numba).
 
@@ -139,9 +139,8 @@ def acceleration_greenwich(t_s, r, v, epoch, field: geopotential.GravityField, d
 _RHO_NONE, _RHO_TABLE, _RHO_GOST = 0, 1, 2  # density of the compiled rhs: none; ρ(t) tabulated; GOST at the position
 _J2000 = np.datetime64("2000-01-01T12:00:00", "ns")
 # the attitude integrator's DOP853 tableau, step control and compiled helpers (recon.dop853), shared
-_B, _C, _D, _E3, _E5 = dop853._B, dop853._C, dop853._D, dop853._E3, dop853._E5
+_B, _C, _D = dop853._B, dop853._C, dop853._D
 N_STAGES, N_STAGES_EXTENDED, N_DENSE = dop853.N_STAGES, dop853.N_STAGES_EXTENDED, dop853.N_DENSE
-SAFETY, MIN_FACTOR, MAX_FACTOR, ERROR_EXPONENT = dop853.SAFETY, dop853.MIN_FACTOR, dop853.MAX_FACTOR, dop853.ERROR_EXPONENT
 _combine, _rms_scaled, _stage_state = dop853._combine, dop853._rms_scaled, dop853._stage_state
 _OUT_OF_RANGE = 4  # status of _dop853_orbit beyond dop853's: the GOST density undefined at a stage's height
 MAX_NFEV = 20_000_000
@@ -296,31 +295,11 @@ def _dop853_orbit(t0, t1, y0, rtol, atol, max_step, max_nfev, c, s, gm, radius, 
                     break
             if status != dop853.OK:
                 break
-            # scipy's DOP853._estimate_error_norm
-            _combine(k, _E5, N_STAGES + 1, err5)
-            _combine(k, _E3, N_STAGES + 1, err3)
-            e5 = 0.0
-            e3 = 0.0
-            for i in range(n):
-                sc_i = atol[i] + max(abs(y[i]), abs(y_new[i])) * rtol
-                e5 += (err5[i] / sc_i) ** 2
-                e3 += (err3[i] / sc_i) ** 2
-            if e5 == 0.0 and e3 == 0.0:
-                err = 0.0
-            else:
-                err = h_abs * e5 / np.sqrt((e5 + 0.01 * e3) * n)
+            err = dop853._error_norm(k, y, y_new, atol, rtol, h_abs, err5, err3)
+            h_abs *= dop853._step_factor(err, rejected)
             if err < 1.0:
-                factor = MAX_FACTOR if err == 0.0 else min(MAX_FACTOR, SAFETY * err**ERROR_EXPONENT)
-                if rejected:
-                    factor = min(1.0, factor)
-                h_abs *= factor
                 break
-            # rejected (also a NaN error: the factor is then MIN_FACTOR, as Python's max(0.2, nan))
-            err_nan = err != err
-            factor = SAFETY * err**ERROR_EXPONENT
-            if not factor > MIN_FACTOR:
-                factor = MIN_FACTOR
-            h_abs *= factor
+            err_nan = err != err  # a NaN error is a rejection too (its factor MIN_FACTOR)
             rejected = True
         if status != dop853.OK:
             break
