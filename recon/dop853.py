@@ -571,6 +571,37 @@ def _step_factor(err, rejected):
 
 
 @njit(cache=True)
+def _store_dense(n_steps, cap, ts, y_old, coeffs, y, y_new, k, h):
+    """Step ``n_steps``'s dense-output coefficients (scipy's ``_dense_output_impl``: the first three
+    rows from the ends, the rest from the extended stages), the per-step arrays grown geometrically
+    when full. Returns (ts, y_old, coeffs, cap, whether the coefficients are finite)."""
+    n = y.shape[0]
+    if n_steps == cap:
+        cap *= 2
+        ts2 = np.empty(cap + 1)
+        ts2[:n_steps + 1] = ts[:n_steps + 1]
+        y2 = np.empty((cap, n))
+        y2[:n_steps] = y_old[:n_steps]
+        c2 = np.empty((cap, N_DENSE, n))
+        c2[:n_steps] = coeffs[:n_steps]
+        ts, y_old, coeffs = ts2, y2, c2
+    cf = coeffs[n_steps]
+    for i in range(n):
+        dy = y_new[i] - y[i]
+        f_old = k[0, i]
+        cf[0, i] = dy
+        cf[1, i] = h * f_old - dy
+        cf[2, i] = 2.0 * dy - h * (k[N_STAGES, i] + f_old)
+        y_old[n_steps, i] = y[i]
+    for r in range(N_DENSE - 3):
+        row = cf[3 + r]
+        _combine(k, _D[r], N_STAGES_EXTENDED, row)
+        for i in range(n):
+            row[i] *= h
+    return ts, y_old, coeffs, cap, np.all(np.isfinite(cf))
+
+
+@njit(cache=True)
 def integrate(t0, t1, y0, rtol, atol, max_step, max_nfev, theta, inertia, gm, flags, sx, sc, nc, th_cols, th_pos):
     """DOP853 from (t0, y0) to t1 (either direction), all compiled.
 
@@ -712,29 +743,7 @@ def integrate(t0, t1, y0, rtol, atol, max_step, max_nfev, theta, inertia, gm, fl
             if nfev > max_nfev:
                 return _done(NFEV_CAP, n_steps, ts, y_old, coeffs, nfev, t + _C[s] * h, _norm3(ys))
             _rhs(t + _C[s] * h, ys, k[s], theta, inertia, gm, flags, sx, sc, ws, am, bm, nc, th_cols, th_pos)
-        if n_steps == cap:  # grow the per-step storage geometrically
-            cap *= 2
-            ts2 = np.empty(cap + 1)
-            ts2[:n_steps + 1] = ts[:n_steps + 1]
-            y2 = np.empty((cap, n))
-            y2[:n_steps] = y_old[:n_steps]
-            c2 = np.empty((cap, N_DENSE, n))
-            c2[:n_steps] = coeffs[:n_steps]
-            ts, y_old, coeffs = ts2, y2, c2
-        cf = coeffs[n_steps]
-        for i in range(n):
-            dy = y_new[i] - y[i]
-            f_old = k[0, i]
-            cf[0, i] = dy
-            cf[1, i] = h * f_old - dy
-            cf[2, i] = 2.0 * dy - h * (k[N_STAGES, i] + f_old)
-            y_old[n_steps, i] = y[i]
-        for r in range(N_DENSE - 3):
-            row = cf[3 + r]
-            _combine(k, _D[r], N_STAGES_EXTENDED, row)
-            for i in range(n):
-                row[i] *= h
-        finite = np.all(np.isfinite(cf))
+        ts, y_old, coeffs, cap, finite = _store_dense(n_steps, cap, ts, y_old, coeffs, y, y_new, k, h)
         if not finite:  # cannot pass the error test with NaN, but the three dense stages are not tested
             return _done(NON_FINITE, n_steps, ts, y_old, coeffs, nfev, t, _norm3(y))
         n_steps += 1

@@ -139,7 +139,7 @@ def acceleration_greenwich(t_s, r, v, epoch, field: geopotential.GravityField, d
 _RHO_NONE, _RHO_TABLE, _RHO_GOST = 0, 1, 2  # density of the compiled rhs: none; ρ(t) tabulated; GOST at the position
 _J2000 = np.datetime64("2000-01-01T12:00:00", "ns")
 # the attitude integrator's DOP853 tableau, step control and compiled helpers (recon.dop853), shared
-_B, _C, _D = dop853._B, dop853._C, dop853._D
+_B, _C = dop853._B, dop853._C
 N_STAGES, N_STAGES_EXTENDED, N_DENSE = dop853.N_STAGES, dop853.N_STAGES_EXTENDED, dop853.N_DENSE
 _combine, _rms_scaled, _stage_state = dop853._combine, dop853._rms_scaled, dop853._stage_state
 _OUT_OF_RANGE = 4  # status of _dop853_orbit beyond dop853's: the GOST density undefined at a stage's height
@@ -314,29 +314,8 @@ def _dop853_orbit(t0, t1, y0, rtol, atol, max_step, max_nfev, c, s, gm, radius, 
                 break
         if status != dop853.OK:
             break
-        if n_steps == cap:  # grow the per-step storage geometrically
-            cap *= 2
-            ts2 = np.empty(cap + 1)
-            ts2[:n_steps + 1] = ts[:n_steps + 1]
-            y2 = np.empty((cap, n))
-            y2[:n_steps] = y_old[:n_steps]
-            c2 = np.empty((cap, N_DENSE, n))
-            c2[:n_steps] = coeffs[:n_steps]
-            ts, y_old, coeffs = ts2, y2, c2
-        cf = coeffs[n_steps]
-        for i in range(n):
-            dy = y_new[i] - y[i]
-            f_old = k[0, i]
-            cf[0, i] = dy
-            cf[1, i] = h * f_old - dy
-            cf[2, i] = 2.0 * dy - h * (k[N_STAGES, i] + f_old)
-            y_old[n_steps, i] = y[i]
-        for r in range(N_DENSE - 3):
-            row = cf[3 + r]
-            _combine(k, _D[r], N_STAGES_EXTENDED, row)
-            for i in range(n):
-                row[i] *= h
-        if not np.all(np.isfinite(cf)):
+        ts, y_old, coeffs, cap, finite = dop853._store_dense(n_steps, cap, ts, y_old, coeffs, y, y_new, k, h)
+        if not finite:
             status = dop853.NON_FINITE
             break
         n_steps += 1
