@@ -110,6 +110,10 @@ def _bench_kalman():
         print("Kalman filter: no embedded data (make data), skipped")
         return {}
     out = {}
+    # numba compiles (or loads from its cache) the filter path's kernels at their first call in a
+    # process — seconds, once, not the filter's cost: a short run first
+    warm = prepare(tel, "params/foton_m3.yaml", sensors=["M1", "M3", "M4"], duration_s=7200.0)
+    kalman.run_smoother(kalman.run_filter(warm, "f2", grid_s=200.0))
     spans = [("kf_rts_16h_s", 60200.0)] + ([("kf_rts_flight_s", None)] if os.environ.get("BENCH_FLIGHT") else [])
     for key, dur in spans:
         seg = prepare(tel, "params/foton_m3.yaml", sensors=["M1", "M3", "M4"], duration_s=dur)

@@ -246,6 +246,14 @@ def test_foton_m2_first_session(m2, tmp_path):
     path = io.write_product(ds, tmp_path, "kf_kinematic", params=params)
     with xr.open_dataset(path) as back:
         assert back.attrs["method"] == "kf_kinematic" and back.sizes["node"] == ds.sizes["node"]
+    # ω̇, a difference of two readings across the 12-s step, lies within its √2 σ_g / Δt (3σ) of the truth's
+    from recon import validation
+
+    ok = np.all(np.isfinite(ds.omega_dot.values), axis=1)
+    t_ok = ds.time.values[ok]
+    z = (ds.omega_dot.values[ok] - validation.truth_omega_dot(truth, t_ok)) / ds.omega_dot_sigma.values[ok]
+    assert 0.7 <= np.sqrt(np.mean(z**2)) <= 1.3, np.sqrt(np.mean(z**2))
+    assert np.mean(np.all(np.abs(z) <= 3.0, axis=1)) >= 0.98
 
 
 def test_foton_m2_rate_gaps_restart_and_smooth_piecewise(m2):

@@ -732,12 +732,12 @@ def _step_owner(run, t_s):
 
 
 def _series(run, smoothed, t):
-    """q, ω, σ, ω̇ on times t from the steps' paths (NaN outside)."""
+    """q, ω, σ, ω̇ and its σ on times t from the steps' paths (NaN outside)."""
     model, lay = run.model, run.model.layout
     x, cov, q_ref = run.node_states(smoothed)
     own = _step_owner(run, t)
     q = np.full((len(t), 4), np.nan)
-    w, sa, sw, wdot = (np.full((len(t), 3), np.nan) for _ in range(4))
+    w, sa, sw, wdot, swdot = (np.full((len(t), 3), np.nan) for _ in range(5))
     mount = model.rate_sensor.mount
     sig_g2 = model.rate_sensor.sigma_rad_s**2
     for k in np.unique(own[own >= 0]):
@@ -752,7 +752,9 @@ def _series(run, smoothed, t):
         pb = cov[k + 1][lay.gyro_bias, lay.gyro_bias]
         sw[m] = np.sqrt(np.diag(mount @ (sig_g2 * np.eye(3) + pb) @ mount.T))
         wdot[m] = (ses.s[st.k] - ses.s[st.k - 1]) @ mount.T / (st.t1 - st.t0)
-    return q, w, sa, sw, wdot, own
+        # two independent readings of white noise σ_g (the bias cancels); M_g orthogonal keeps it per axis
+        swdot[m] = np.sqrt(2.0 * sig_g2) / (st.t1 - st.t0)
+    return q, w, sa, sw, wdot, swdot, own
 
 
 def product(run: KinematicFilterRun, *, smoothed=None, step_s=10.0):
@@ -770,13 +772,16 @@ def product(run: KinematicFilterRun, *, smoothed=None, step_s=10.0):
     x, cov, q_ref = run.node_states(smoothed)
     t_nodes = run.t_nodes
     t = np.arange(t_nodes[0], t_nodes[-1] + 1e-9, step_s)
-    q, w, sa, sw, wdot, own = _series(run, smoothed, t)
+    q, w, sa, sw, wdot, swdot, own = _series(run, smoothed, t)
     label = "RTS smoother" if smoothed else "kinematic filter"
     data = attitude_series(t, q, w, sa, sw, seg.orbit, label=label)
     data["omega"][2]["long_name"] = f"absolute angular velocity in body axes: rate readings less the {label}'s bias"
     data["omega_sigma"][2]["long_name"] = "formal 1-sigma: rate-sensor noise and the bias covariance"
     data["omega_dot"] = (("time", "axis"), wdot, {"units": "rad s-2", "long_name": "absolute angular acceleration in body "
                                                   "axes: difference of the rate readings across the filter step (noisy)"})
+    data["omega_dot_sigma"] = (("time", "axis"), swdot, {"units": "rad s-2", "long_name": "1-sigma of omega_dot from the "
+                                                         "rate-sensor noise, sqrt(2) sigma_g / step (not the change of "
+                                                         "omega_dot within the step)"})
     data["step_index"] = ("time", own.astype(np.int32), {"long_name": "filter step (t_{n-1}, t_n] whose path gives the series, "
                                                                        "-1 = none (gap between sessions)"})
     n_steps = len(run.steps)
@@ -873,7 +878,7 @@ def product(run: KinematicFilterRun, *, smoothed=None, step_s=10.0):
     data.update(sensor_mountings(seg.sensors.sensors, seg.sensors.mounts))
     data["state_units"] = ("state", np.array(lay.units()), {"long_name": "units of each state component"})
     if smoothed:
-        qf, wf, saf, _, _, _ = _series(run, False, t)
+        qf, wf, saf, _, _, _, _ = _series(run, False, t)
         xf, covf, _ = run.node_states(False)
         sigf = np.sqrt(np.maximum(np.diagonal(covf, axis1=1, axis2=2), 0.0))
         fdata = attitude_series(t, qf, wf, saf, saf, seg.orbit, label="kinematic filter")
