@@ -25,8 +25,13 @@ from importlib import resources
 import numba
 import numpy as np
 
-from .constants import WGS84_A, WGS84_F
+from . import frames
 from .frames import geodetic_from_greenwich, gmst, sun_direction_inertial
+
+# frames' formulas, compiled for the one-point density (the same lines as the array versions use)
+_geodetic_latitude_height = numba.njit(cache=True)(frames.geodetic_latitude_height)
+_sun_right_ascension_declination = numba.njit(cache=True)(frames.sun_right_ascension_declination)
+_gmst_of_julian_date = numba.njit(cache=True)(frames.gmst_of_julian_date)
 
 __all__ = ["H_MIN_KM", "H_MAX_KM", "tables", "f0_column", "night_density", "factor_polynomial", "kp_factor", "semiannual",
            "SolarGeomagnetic", "density", "compiled_tables", "density_point"]
@@ -211,14 +216,7 @@ def density_point(x, y, z, jd, day_of_year, f107, f81, kp, poly, switch, f0s, rh
     float
         ρ, or NaN outside the standard's heights (the caller says so; :func:`density` raises).
     """
-    # geodetic height: Bowring's iteration of frames.geodetic_from_greenwich
-    e2 = WGS84_F * (2.0 - WGS84_F)
-    p = np.hypot(x, y)
-    lat = np.arctan2(z, p * (1.0 - e2))
-    for _ in range(5):
-        nn = WGS84_A / np.sqrt(1.0 - e2 * np.sin(lat) ** 2)
-        lat = np.arctan2(z + e2 * nn * np.sin(lat), p)
-    h = (p * np.cos(lat) + z * np.sin(lat) - WGS84_A * np.sqrt(1.0 - e2 * np.sin(lat) ** 2)) / 1000.0
+    h = _geodetic_latitude_height(x, y, z)[1] / 1000.0
     if not (h >= 120.0 and h <= 1500.0):  # H_MIN_KM, H_MAX_KM (also NaN)
         return np.nan
     col = 0
@@ -227,18 +225,8 @@ def density_point(x, y, z, jd, day_of_year, f107, f81, kp, poly, switch, f0s, rh
             col = j
     f0 = f0s[col]
     k0 = 1.0 + _poly_point(poly, switch, 1, h, col) * (f81 - f0) / f0
-    # the Sun (frames.sun_direction_inertial) and GMST (frames.gmst) of the time
-    n = jd - 2451545.0
-    lon_mean = np.deg2rad(280.460 + 0.9856474 * n)
-    g = np.deg2rad(357.528 + 0.9856003 * n)
-    lam = lon_mean + np.deg2rad(1.915) * np.sin(g) + np.deg2rad(0.020) * np.sin(2 * g)
-    eps = np.deg2rad(23.439 - 4e-7 * n)
-    alpha_s = np.mod(np.arctan2(np.cos(eps) * np.sin(lam), np.cos(lam)), 2 * np.pi)
-    delta_s = np.arcsin(np.sin(eps) * np.sin(lam))
-    tu = (jd - 2451545.0) / 36525.0
-    sec = 67310.54841 + (876600.0 * 3600.0 + 8640184.812866) * tu + 0.093104 * tu**2 - 6.2e-6 * tu**3
-    sidereal = np.mod(sec * (2.0 * np.pi / 86400.0), 2.0 * np.pi)
-    beta = alpha_s - sidereal + phi1[col]
+    alpha_s, delta_s = _sun_right_ascension_declination(jd - 2451545.0)
+    beta = alpha_s - _gmst_of_julian_date(jd) + phi1[col]
     rn = np.sqrt(x * x + y * y + z * z)
     cos_phi = (z * np.sin(delta_s) + np.cos(delta_s) * (x * np.cos(beta) + y * np.sin(beta))) / rn
     n_exp = n_coef[0] + h * (n_coef[1] + h * n_coef[2])

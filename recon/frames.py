@@ -42,10 +42,43 @@ def rot3(a):
 
 def gmst(times) -> np.ndarray:
     """Greenwich mean sidereal time [rad, 0…2π] of UTC datetime64 times (IAU 1982, UT1≈UTC)."""
-    jd = julian_date(times)
+    return gmst_of_julian_date(julian_date(times))
+
+
+# The next three take floats or arrays and only numpy functions numba knows, so that the compiled
+# GOST density (recon.atmosphere.density_point) runs these same lines, compiled.
+
+def gmst_of_julian_date(jd):
+    """GMST [rad, 0…2π] of Julian dates (UTC): the IAU 1982 polynomial of :func:`gmst`."""
     tu = (jd - 2451545.0) / 36525.0
     sec = 67310.54841 + (876600.0 * 3600.0 + 8640184.812866) * tu + 0.093104 * tu**2 - 6.2e-6 * tu**3
     return np.mod(sec * (2.0 * np.pi / 86400.0), 2.0 * np.pi)
+
+
+def sun_right_ascension_declination(days_j2000):
+    """(α, δ) [rad] of the Sun, ``days_j2000`` days from J2000 (JD 2451545.0): the Astronomical
+    Almanac's low-precision solar coordinates of :func:`sun_direction_inertial`."""
+    n = days_j2000
+    L = np.deg2rad(280.460 + 0.9856474 * n)
+    g = np.deg2rad(357.528 + 0.9856003 * n)
+    lam = L + np.deg2rad(1.915) * np.sin(g) + np.deg2rad(0.020) * np.sin(2 * g)
+    eps = np.deg2rad(23.439 - 4e-7 * n)
+    alpha = np.mod(np.arctan2(np.cos(eps) * np.sin(lam), np.cos(lam)), 2 * np.pi)
+    delta = np.arcsin(np.sin(eps) * np.sin(lam))
+    return alpha, delta
+
+
+def geodetic_latitude_height(x, y, z):
+    """(geodetic latitude rad, height m) above the WGS-84 ellipsoid of Greenwich coordinates
+    (Bowring iteration) — :func:`geodetic_from_greenwich` without the longitude."""
+    e2 = WGS84_F * (2.0 - WGS84_F)
+    p = np.hypot(x, y)
+    lat = np.arctan2(z, p * (1.0 - e2))
+    for _ in range(5):
+        n = WGS84_A / np.sqrt(1.0 - e2 * np.sin(lat) ** 2)
+        lat = np.arctan2(z + e2 * n * np.sin(lat), p)
+    # this form of the height stays regular at the poles
+    return lat, p * np.cos(lat) + z * np.sin(lat) - WGS84_A * np.sqrt(1.0 - e2 * np.sin(lat) ** 2)
 
 
 def inertial_to_greenwich(r_inertial, v_inertial, sidereal_angle_rad):
@@ -80,16 +113,8 @@ def geodetic_from_greenwich(r_greenwich):
     """(latitude rad, longitude rad, height m) above the WGS-84 ellipsoid (Bowring iteration)."""
     r = np.asarray(r_greenwich, dtype=float)
     x, y, z = np.moveaxis(r, -1, 0)
-    e2 = WGS84_F * (2.0 - WGS84_F)
-    p = np.hypot(x, y)
-    lon = np.arctan2(y, x)
-    lat = np.arctan2(z, p * (1.0 - e2))
-    for _ in range(5):
-        n = WGS84_A / np.sqrt(1.0 - e2 * np.sin(lat) ** 2)
-        lat = np.arctan2(z + e2 * n * np.sin(lat), p)
-    # this form of the height stays regular at the poles
-    height_m = p * np.cos(lat) + z * np.sin(lat) - WGS84_A * np.sqrt(1.0 - e2 * np.sin(lat) ** 2)
-    return lat, lon, height_m
+    lat, height_m = geodetic_latitude_height(x, y, z)
+    return lat, np.arctan2(y, x), height_m
 
 
 def sun_direction_inertial(times):
@@ -98,13 +123,7 @@ def sun_direction_inertial(times):
     Low-precision solar coordinates of the Astronomical Almanac (≈0.01°), ample for the
     diurnal bulge of the density model.
     """
-    n = julian_date(times) - 2451545.0
-    L = np.deg2rad(280.460 + 0.9856474 * n)
-    g = np.deg2rad(357.528 + 0.9856003 * n)
-    lam = L + np.deg2rad(1.915) * np.sin(g) + np.deg2rad(0.020) * np.sin(2 * g)
-    eps = np.deg2rad(23.439 - 4e-7 * n)
-    alpha = np.mod(np.arctan2(np.cos(eps) * np.sin(lam), np.cos(lam)), 2 * np.pi)
-    delta = np.arcsin(np.sin(eps) * np.sin(lam))
+    alpha, delta = sun_right_ascension_declination(julian_date(times) - 2451545.0)
     u = np.stack([np.cos(delta) * np.cos(alpha), np.cos(delta) * np.sin(alpha), np.sin(delta)], -1)
     return u, alpha, delta
 
