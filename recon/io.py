@@ -768,7 +768,7 @@ def output_lock(out_dir) -> OutputLock:
 #: Product variables stored as float32: measurement-scale quantities whose 24-bit mantissa (6e-8
 #: relative: 1e-3 nT at 2e4 nT, 2e-9 of a σ) is far below their own noise — residuals in nT,
 #: formal σ, NIS. Attitude, rates, ω̇, estimates, covariances and microaccelerations stay float64.
-PRODUCT_FLOAT32 = ("residual", "rate_residual", "residual_rms", "rate_fit_rms", "nis")
+PRODUCT_FLOAT32 = ("residual", "residual_rms", "rate_fit_rms", "nis")
 #: Chunk length along the first dimension of large product variables (netCDF4/HDF5 chunks).
 CHUNK = 8192
 

@@ -97,6 +97,7 @@ class IntervalFit:
     message: str = ""
     rejected: np.ndarray = field(default=None, repr=False)  # (n, s) on the interval's samples
     residual_nT: np.ndarray = field(default=None, repr=False)  # (n, s, 3) h − ĥ − bias on them
+    mounting_gain: np.ndarray = field(default=None, repr=False)  # (n_free, 3 s) ∂ẑ/∂δ when mountings are considered
 
     @property
     def ok(self) -> bool:

@@ -75,10 +75,8 @@ from .. import dynamics
 from .. import quaternion as quat
 from ..integrate import N_Z, Z_ATTITUDE, Z_OMEGA, integrate_attitude
 from . import information as inf
-from .engine import consider_covariance
-from .lsq_dynamic import DynamicModel, InitialState, fit_interval, model_field, screened_first_stage
+from .lsq_dynamic import DynamicModel, InitialState, fit_interval, screened_first_stage
 from .progress import Progress
-from .sensors import centred_residuals
 from .status import Status
 
 __all__ = ["FilterLayout", "StepSamples", "AttitudeFilterModel", "FilterRun", "initial_estimate", "run_filter", "run_smoother",
@@ -464,9 +462,9 @@ def initial_estimate(segment, model: DynamicModel, layout: FilterLayout, t_start
 
         [[k P_formal + D P_δ Dᵀ, −D P_δ], [−P_δ Dᵀ, P_δ]],      D = ∂ẑ/∂δ_true
 
-    (:func:`_mounting_shift`; the fit's covariance is P_formal + D P_δ Dᵀ), only the data's part
-    inflated by k = ``prior_inflation``: the mounting prior is not information from the data that
-    the first filter steps use again."""
+    (D = −``fit.mounting_gain``, lsq_dynamic.with_mounting_consider; the fit's covariance is
+    P_formal + D P_δ Dᵀ), only the data's part inflated by k = ``prior_inflation``: the mounting
+    prior is not information from the data that the first filter steps use again."""
     settings = segment.params.methods.lsq
     t_end = min(t_start + settings.interval_s, segment.t_last)
     meas = segment.meas.window(t_start, t_end)
@@ -489,7 +487,9 @@ def initial_estimate(segment, model: DynamicModel, layout: FilterLayout, t_start
     z = slice(0, 6 + layout.n_theta)
     p_z = fit.covariance[np.ix_(pos, pos)]
     if layout.mounting:
-        shift = _mounting_shift(model, env, meas, fit)[pos]
+        # D = ∂ẑ/∂δ_true = −G_δ: the consider gain G_δ is ∂ẑ/∂δ for a δ put into the model, and data
+        # made with δ_true need the model at δ_true, so ẑ(0) ≈ z − G_δ δ_true (engine.consider_covariance)
+        shift = -fit.mounting_gain[pos]
         formal = p_z - shift @ model.sensors.mounting_covariance() @ shift.T  # what with_mounting_consider added, taken off
         p_delta = _mounting_prior(model.sensors)
         cov[z, z] = formal * prior_inflation + shift @ p_delta @ shift.T
@@ -500,27 +500,6 @@ def initial_estimate(segment, model: DynamicModel, layout: FilterLayout, t_start
         cov[z, z] = p_z * prior_inflation
     cov[layout.bias, layout.bias] = np.eye(3 * layout.n_sensors) * bias_sigma_nT**2
     return Estimate0(t_start, x, cov, p.q0, f"batch start on [{t_start:.0f}, {t_end:.0f}] s: {msg}")
-
-
-def _mounting_shift(model: DynamicModel, env, meas, fit) -> np.ndarray:
-    """D = ∂ẑ/∂δ_true (n_free, 3 s): how true mounting errors δ_s move the estimate of a batch fit
-    that assumed δ = 0, ẑ − z = D δ_true to first order. It is minus the consider gain
-    G = −(J_zᵀ J_z)⁻¹ J_zᵀ J_δ of :func:`recon.estimation.engine.consider_covariance` (G is ∂ẑ/∂δ
-    for a δ put into the *model*; data made with δ_true need the model at δ_true to be fitted
-    without bias, so ẑ(0) ≈ z − G δ_true), recomputed as
-    :func:`recon.estimation.lsq_dynamic.with_mounting_consider` computes it (the same model field on
-    the samples kept, the same prior rows), so that D P_δ Dᵀ is what that added."""
-    sensors = model.sensors
-    kept = meas.with_rejected(fit.rejected)
-    h, jac = model_field(model, fit.solution, env, kept.t_s, jacobian=True)
-    jac = np.concatenate([jac, sensors.mounting_jacobian(h)], axis=-1)
-    full_free = np.concatenate([fit.free, np.ones(jac.shape[-1] - len(fit.free), bool)])
-    _, jr, _, _, _ = centred_residuals(sensors, kept, h, jac, full_free)
-    nf = int(fit.free.sum())
-    j_z = jr[:, :nf]
-    _, j_p = model.prior_rows(fit.point.theta, fit.free)
-    _, gain = consider_covariance(j_z.T @ j_z + j_p.T @ j_p, j_z, jr[:, nf:], sensors.mounting_covariance())
-    return -gain
 
 
 def _mounting_prior(sensors) -> np.ndarray:

@@ -120,7 +120,7 @@ from .. import dynamics
 from .. import quaternion as quat
 from . import information as inf
 from .chain import interval_bounds
-from .kalman import GN_OPTIONS, Estimate0, FilterStep, _restart_update, _step_data, chart_change
+from .kalman import GN_OPTIONS, Estimate0, FilterStep, _mounting_prior, _restart_update, _step_data, _with_mounting, chart_change
 from .kalman import run_smoother as _run_smoother_piecewise
 from .kinematics import earth_factor, propagate, screen_rate_samples
 from .lsq_kinematic import GRID_SUBSTEPS, MIN_RATE_SAMPLES, KinematicModel, _check_rate_units, fit_session, rate_sessions
@@ -470,27 +470,6 @@ def initial_estimate(segment, lsq_model: KinematicModel, layout: KinematicLayout
 
 # ------------------------------------------------------------------------------ one step
 
-def _with_mounting(start: Estimate0, layout: KinematicLayout, sensors: SensorModel) -> Estimate0:
-    """A given start in the layout without mounting states, extended by them (0, with the prior
-    ``mounting_sigma_deg``) when the filter has them; any other size is an error."""
-    n = len(start.x)
-    if n == layout.dim:
-        return start
-    if not (layout.mounting and n == layout.mount.start):
-        raise ValueError(f"the given start has {n} state components, the filter {layout.dim} ({', '.join(layout.names())})")
-    x = np.concatenate([start.x, np.zeros(layout.dim - n)])
-    cov = np.zeros((layout.dim, layout.dim))
-    cov[:n, :n] = start.cov
-    cov[layout.mount, layout.mount] = _mounting_prior(sensors)
-    return replace(start, x=x, cov=cov)
-
-
-def _mounting_prior(sensors: SensorModel) -> np.ndarray:
-    """Covariance (3 s, 3 s) [rad²] of the mounting states at a start; a sensor given σ = 0 keeps
-    a tiny one, since the information form needs a regular covariance."""
-    return sensors.mounting_covariance(floor_rad=1e-9)
-
-
 def filter_step(model: KinematicFilterModel, x, info, q_ref, nodes, s_mid, pairs, y, kvar, L, *, reject_sigma=None,
                 options=GN_OPTIONS, step=None):
     """Predict and update one step (t_{n−1}, t_n] = (nodes[0], nodes[−1]], then re-centre; returns
@@ -599,9 +578,7 @@ def run_kinematic_filter(segment, *, start=None, reject_sigma=None, prior_inflat
     params = seg.params
     kset = params.methods.kalman
     reject_sigma = float(reject_sigma or kset.innovation_reject_sigma)
-    mount_sigma = seg.sensors.mounting_sigma_rad
-    with_mounting = mount_sigma is not None and bool(np.any(np.asarray(mount_sigma) > 0))
-    lay = KinematicLayout(tuple(seg.sensors.sensors), mounting=with_mounting)
+    lay = KinematicLayout(tuple(seg.sensors.sensors), mounting=seg.sensors.has_mounting_error)
     env = seg.make_env(seg.t_first, seg.t_last)
     model = KinematicFilterModel(lay, seg.sensors, seg.rate_sensor, seg.meas.t_s, env.at(seg.meas.t_s)[3], int(substeps))
     lsq_model = KinematicModel.from_params(params, seg.sensors.sensors)

@@ -163,7 +163,8 @@ def with_mounting_consider(problem: DynamicProblem, meas: Measurements, fit: Int
     of a degree) but turns the fitted body frame by about the sensors' mean δ, and its rate by
     δ × ω: without it the formal σ of the attitude and ω are 2–3 times smaller than the errors on
     a simulated flight with 0.01–0.06° mountings. Uses the fit's own solution and its samples
-    kept; a fit without a covariance, or sensors without a mounting σ, are returned as they are.
+    kept, and keeps the gain G_δ (``fit.mounting_gain``); a fit without a covariance, or sensors
+    without a mounting σ, are returned as they are.
     """
     sensors = problem.model.sensors
     if fit.covariance is None or fit.solution is None or not sensors.has_mounting_error:
@@ -176,7 +177,7 @@ def with_mounting_consider(problem: DynamicProblem, meas: Measurements, fit: Int
     nf = int(fit.free.sum())
     j_z = jr[:, :nf]
     _, j_p = problem.model.prior_rows(fit.point.theta, fit.free)
-    add, _ = consider_covariance(j_z.T @ j_z + j_p.T @ j_p, j_z, jr[:, nf:], sensors.mounting_covariance())
+    add, fit.mounting_gain = consider_covariance(j_z.T @ j_z + j_p.T @ j_p, j_z, jr[:, nf:], sensors.mounting_covariance())
     fit.covariance = fit.covariance + add
     return fit
 

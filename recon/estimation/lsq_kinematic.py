@@ -344,7 +344,6 @@ class KinematicFit(IntervalFit):
     mag_covariance: np.ndarray = None
     consider_gain: np.ndarray = field(default=None, repr=False)  # (n_free, n_c)
     consider_solution: object = field(default=None, repr=False)  # the solution with the c columns
-    mounting_gain: np.ndarray = field(default=None, repr=False)  # (n_free, 3 s) ∂ẑ/∂δ
     mounting_cov: np.ndarray = field(default=None, repr=False)  # (3 s, 3 s) P_δ
 
     @classmethod
