@@ -29,8 +29,8 @@ from .constants import GM_EARTH, OMEGA_EARTH_VECTOR
 from .quaternion import skew
 
 __all__ = ["N_STATE", "N_PARAM", "PARAM_NAMES", "PARAM_UNITS", "THETA_AERO", "THETA_GYRO", "THETA_DIPOLE", "THETA_TORQUE",
-           "NORM_GAIN", "xi", "to_body", "to_body_jacobian", "Torques", "RigidBody", "rhs", "kinetic_energy",
-           "angular_momentum_body"]
+           "NORM_GAIN", "xi", "to_body", "to_body_jacobian", "Torques", "RigidBody", "rhs", "omega_dot_and_sigma",
+           "kinetic_energy", "angular_momentum_body"]
 
 N_STATE = 7
 N_PARAM = 12
@@ -134,6 +134,32 @@ def rhs(t, y, theta, body: RigidBody, env, jacobian=False):
 
 
 _ZERO3 = np.zeros(3)
+
+
+def omega_dot_and_sigma(body: RigidBody, env, t, q, w, theta, dy_dx, cov_x, theta_of_x, drag_relative_sigma=0.0):
+    """ω̇ (n, 3) [rad/s²] along a solution (q, ω)(t) with torque parameters θ (12,), and its 1-σ (n, 3).
+
+    ``dy_dx`` (n, 7, m) is ∂(q, ω)/∂x of the solution with respect to an estimator's unknowns x
+    (m), ``cov_x`` (m, m) their covariance, ``theta_of_x`` (m,) the θ index each x is (−1: none).
+    Then (docs/METHODS.md, microaccelerations)
+
+        ∂ω̇/∂x = ∂f_ω/∂y · ∂y/∂x + ∂f_ω/∂θ,      P_ω̇ = (∂ω̇/∂x) P_x (∂ω̇/∂x)ᵀ + (ε_D I⁻¹ M_a)²
+
+    the last term the density model's error ε_D = ``drag_relative_sigma`` in the aerodynamic torque
+    (per axis: the data fix q and ω, not the torque's variation, so a model's ω̇ carries it
+    directly). One :func:`rhs` with its Jacobian per time.
+    """
+    t = np.atleast_1d(np.asarray(t, float))
+    out = [rhs(ti, np.concatenate([qi, wi]), theta, body, env, jacobian=True) for ti, qi, wi in zip(t, q, w, strict=True)]
+    wdot = np.array([o[0][4:7] for o in out]).reshape(-1, 3)
+    f_y = np.array([o[1][4:7] for o in out]).reshape(-1, 3, N_STATE)
+    f_theta = np.array([o[2][4:7] for o in out]).reshape(-1, 3, N_PARAM)
+    jac = f_y @ dy_dx
+    is_theta = np.asarray(theta_of_x) >= 0
+    jac[:, :, is_theta] += f_theta[:, :, np.asarray(theta_of_x)[is_theta]]
+    var = np.einsum("nik,kl,nil->ni", jac, cov_x, jac)
+    aero = f_theta[:, :, THETA_AERO] @ np.asarray(theta, float)[THETA_AERO]  # M_a is linear in p: I⁻¹ M_a = ∂f_ω/∂p · p
+    return wdot, np.sqrt(np.maximum(var, 0.0) + (drag_relative_sigma * aero) ** 2)
 
 
 @njit(cache=True)

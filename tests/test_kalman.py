@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
+from recon import dynamics
 from recon import quaternion as quat
 from recon.estimation import Measurements, SensorModel, Status, kalman
 from recon.estimation.lsq_dynamic import DynamicModel
@@ -361,7 +362,11 @@ def test_omega_dot_sigma_is_the_motion_equations_jacobian_against_finite_differe
     difference of ω̇ along the step's curves re-integrated from x ± u (each state component in turn;
     the biases and mounting states do not move ω̇); and the density-model term is the aerodynamic
     torque's part of ω̇ on the same curve."""
-    from recon.estimation.kalman_products import motion_derivatives, omega_dot_series
+    from recon.estimation.kalman_products import omega_dot_series
+
+    def motion_wdot(q, w, theta):  # ω̇ of the motion equations, one dynamics.rhs per time
+        return np.array([dynamics.rhs(ti, np.concatenate([qi, wi]), theta, afm.model.body, afm.env)[4:7]
+                         for ti, qi, wi in zip(t, q, w, strict=True)])
 
     rng = np.random.default_rng(12)
     seg = _segment(perfect, perfect.measurements(rng), mounting_sigma_deg=0.1)
@@ -378,7 +383,7 @@ def test_omega_dot_sigma_is_the_motion_equations_jacobian_against_finite_differe
 
     def wdot(xx):
         q, w, _ = curve(xx)
-        return motion_derivatives(afm, t, q, w, afm.theta_full(xx))[0]
+        return motion_wdot(q, w, afm.theta_full(xx))
 
     motion = curve(x)
     scale = {"dphi": 1e-5, "omega": 1e-7, "aero": 1e-3, "gyro": 1e-3, "torque": 1e-7, "bias": 1.0, "mounting": 1e-4}
@@ -394,7 +399,7 @@ def test_omega_dot_sigma_is_the_motion_equations_jacobian_against_finite_differe
     q, w, _ = motion
     theta = afm.theta_full(x)
     no_aero = np.where(np.arange(12) < 3, 0.0, theta)
-    aero = np.abs(motion_derivatives(afm, t, q, w, theta)[0] - motion_derivatives(afm, t, q, w, no_aero)[0])
+    aero = np.abs(motion_wdot(q, w, theta) - motion_wdot(q, w, no_aero))
     _, sig = omega_dot_series(afm, t, motion, x, np.zeros((layout.dim, layout.dim)), drag_relative_sigma=1.0)
     np.testing.assert_allclose(sig, aero, rtol=1e-9, atol=1e-18)
     assert aero.max() > 0

@@ -148,7 +148,10 @@ def test_omega_dot_sigma_is_the_motion_equations_jacobian_against_finite_differe
     the density-model term is the aerodynamic torque's part of ω̇."""
     import dataclasses
 
-    from recon.estimation.lsq_dynamic import omega_dot, omega_dot_sigma
+    from recon.estimation.lsq_dynamic import omega_dot, omega_dot_and_sigma
+
+    def omega_dot_sigma(*args, **kw):  # the σ of omega_dot_and_sigma
+        return omega_dot_and_sigma(*args, **kw)[1]
 
     model = _model()
     guess = _near_truth(scenario, model, np.random.default_rng(4))
@@ -158,7 +161,7 @@ def test_omega_dot_sigma_is_the_motion_equations_jacobian_against_finite_differe
         return integrate.integrate_attitude(model.body, scenario.env, 0.0, point.q0, point.w0, point.theta, 900.0,
                                             sensitivities=True, rtol=1e-11)
 
-    class _Fit:  # what omega_dot and omega_dot_sigma read of a fit
+    class _Fit:  # what omega_dot and omega_dot_and_sigma read of a fit
         def __init__(self, point, cov=None):
             self.point, self.solution, self.free, self.covariance = point, solved(point), model.free, cov
 

@@ -113,13 +113,12 @@ def blend_weight(t_s, lo, hi):
     return 3 * s**2 - 2 * s**3, (6 * s - 6 * s**2) / (hi - lo)
 
 
-def blended_state(fits, bounds, t_s, omega_dot_of, omega_dot_sigma_of=None):
+def blended_state(fits, bounds, t_s, omega_dot_of):
     """(q, ω, ω̇, attitude σ, ω σ, ω̇ σ) of the blended series at t_s: one interval's solution outside
     the overlaps, across an overlap a C¹ blend of the two (the attitude by a partial rotation from
     one to the other, ω and ω̇ linearly with the weight's derivative term); ``omega_dot_of(k, t)``
-    gives ω̇ of interval k's solution, ``omega_dot_sigma_of(k, t)`` its 1-σ (NaN without it). The
-    σ are blended with the same weight (the two solutions' errors taken as fully correlated: an
-    upper bound of the blend's σ). NaN where no ``ok`` solution covers a time."""
+    gives (ω̇, its 1-σ) of interval k's solution. The σ are blended with the same weight (the two
+    solutions' errors taken as fully correlated: an upper bound of the blend's σ). NaN where no ``ok`` solution covers a time."""
     q, w, sa, sw, own = stitched_state(fits, bounds, t_s)
     t_s = np.asarray(t_s, float)
     wd = np.full((len(t_s), 3), np.nan)
@@ -127,9 +126,7 @@ def blended_state(fits, bounds, t_s, omega_dot_of, omega_dot_sigma_of=None):
     for k, fit in enumerate(fits):
         m = own == k
         if m.any() and fit.ok:
-            wd[m] = omega_dot_of(k, np.clip(t_s[m], fit.t0, fit.t1))
-            if omega_dot_sigma_of is not None:
-                swd[m] = omega_dot_sigma_of(k, np.clip(t_s[m], fit.t0, fit.t1))
+            wd[m], swd[m] = omega_dot_of(k, np.clip(t_s[m], fit.t0, fit.t1))
     for k in range(len(fits) - 1):
         fa, fb = fits[k], fits[k + 1]
         lo, hi = bounds[k + 1][0], bounds[k][1]
@@ -145,11 +142,11 @@ def blended_state(fits, bounds, t_s, omega_dot_of, omega_dot_sigma_of=None):
         q[m] = quat.multiply(qa, quat.from_rotation_vector(wgt[:, None] * rel))
         w[m] = (1 - wgt)[:, None] * wa + wgt[:, None] * wb
         # ω̇ = (1 − w) ω̇_a + w ω̇_b + ẇ (ω_b − ω_a)
-        wd[m] = (1 - wgt)[:, None] * omega_dot_of(k, tm) + wgt[:, None] * omega_dot_of(k + 1, tm) + dwgt[:, None] * (wb - wa)
+        (wda, swda), (wdb, swdb) = omega_dot_of(k, tm), omega_dot_of(k + 1, tm)
+        wd[m] = (1 - wgt)[:, None] * wda + wgt[:, None] * wdb + dwgt[:, None] * (wb - wa)
         saa, swa = fa.state_sigma(tm)
         sab, swb = fb.state_sigma(tm)
         sa[m] = (1 - wgt)[:, None] * saa + wgt[:, None] * sab
         sw[m] = (1 - wgt)[:, None] * swa + wgt[:, None] * swb
-        if omega_dot_sigma_of is not None:
-            swd[m] = (1 - wgt)[:, None] * omega_dot_sigma_of(k, tm) + wgt[:, None] * omega_dot_sigma_of(k + 1, tm)
+        swd[m] = (1 - wgt)[:, None] * swda + wgt[:, None] * swdb
     return q, w, wd, sa, sw, swd

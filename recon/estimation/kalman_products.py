@@ -24,7 +24,7 @@ from .products import attitude_series, sample_residuals, sensor_mountings
 from .sensors import field_in_sensors
 from .status import Status, flag_attributes
 
-__all__ = ["filter_product", "node_segments", "omega_dot_series", "motion_derivatives"]
+__all__ = ["filter_product", "node_segments", "omega_dot_series"]
 
 
 def node_segments(run, smoothed=False):
@@ -47,40 +47,18 @@ def _state_sigma(q, s, cov_node):
     return np.sqrt(np.diagonal(pa, axis1=-2, axis2=-1)), np.sqrt(np.diagonal(pw, axis1=-2, axis2=-1))
 
 
-def motion_derivatives(afm, t, q, w, theta):
-    """(ω̇ (n, 3), ∂f_ω/∂y (n, 3, 7), ∂f_ω/∂θ (n, 3, 12)) of the motion equations at times t along
-    q (n, 4), ω (n, 3) with the torque parameters θ (12,) (``dynamics.rhs``, one call per time)."""
-    body, env = afm.model.body, afm.env
-    out = [dynamics.rhs(ti, np.concatenate([qi, wi]), theta, body, env, jacobian=True)
-           for ti, qi, wi in zip(t, q, w, strict=True)]
-    f = np.array([o[0][4:7] for o in out]).reshape(-1, 3)
-    a = np.array([o[1][4:7] for o in out]).reshape(-1, 3, 7)
-    b = np.array([o[2][4:7] for o in out]).reshape(-1, 3, dynamics.N_PARAM)
-    return f, a, b
-
-
 def omega_dot_series(afm, t, motion, x_node, cov_node, drag_relative_sigma=0.0):
     """ω̇ (n, 3) [rad/s²] along a step's curve at times t, and its 1-σ (n, 3) (docs/METHODS.md §1c);
     ``motion`` = (q, ω, ∂(q, ω)/∂x_node) there, :meth:`AttitudeFilterModel._motion` of the curve
-    integrated from the node state x_node:
-
-        ω̇ = f_ω(q, ω; θ),      ∂ω̇/∂x = ∂f_ω/∂y · ∂y/∂x + ∂f_ω/∂θ_free,      P_ω̇ = (∂ω̇/∂x) P_n (∂ω̇/∂x)ᵀ
-
-    with y = (q, ω)(t), ∂y/∂x the variational equations with respect to the node state and P_n the
-    node covariance; plus the density model's error of the aerodynamic torque, (ε_D I⁻¹ M_a)² per
-    axis, ε_D = ``drag_relative_sigma`` — as the batch method's ``lsq_dynamic.omega_dot_sigma``
-    (the data fix q and ω, not the torque's variation: a model's ω̇ carries its torque error)."""
+    integrated from the node state x_node: the node covariance through the motion equations and the
+    density model's error of the aerodynamic torque, as the batch method's
+    (:func:`recon.dynamics.omega_dot_and_sigma`)."""
     lay = afm.layout
     q, w, s = motion
-    theta = afm.theta_full(x_node)
-    wdot, f_y, f_theta = motion_derivatives(afm, t, q, w, theta)
-    # ∂ω̇/∂x = ∂f_ω/∂y · ∂y/∂x, and ∂f_ω/∂θ on the θ components the state carries
-    jac = f_y @ s
-    jac[:, :, lay.theta] += f_theta[:, :, lay.theta_index]
-    var = np.einsum("nik,kl,nil->ni", jac, cov_node, jac)
-    # M_a is linear in p: I⁻¹ M_a = ∂f_ω/∂p · p
-    aero = f_theta[:, :, dynamics.THETA_AERO] @ theta[dynamics.THETA_AERO]
-    return wdot, np.sqrt(np.maximum(var, 0.0) + (drag_relative_sigma * aero) ** 2)
+    theta_of_x = np.full(lay.dim, -1)
+    theta_of_x[lay.theta] = lay.theta_index
+    return dynamics.omega_dot_and_sigma(afm.model.body, afm.env, t, q, w, afm.theta_full(x_node), s, cov_node, theta_of_x,
+                                        drag_relative_sigma)
 
 
 def filter_product(run, *, step_s=10.0):

@@ -568,28 +568,20 @@ def omega_dot(model: DynamicModel, fit, env, t_s):
                      for t, qi, wi in zip(np.atleast_1d(t_s), np.atleast_2d(q), np.atleast_2d(w), strict=True)])
 
 
-def omega_dot_sigma(model: DynamicModel, fit, env, t_s, drag_relative_sigma=0.0):
-    """1-σ (n, 3) [rad/s²] of ω̇ at t_s: ω̇ = f_ω(q, ω; θ) along the solution, so
-    ∂ω̇/∂z = ∂f_ω/∂y · S(t) + ∂f_ω/∂θ and P_ω̇ = (∂ω̇/∂z) P_z (∂ω̇/∂z)ᵀ, with S(t) = ∂(q, ω)/∂z
-    of the variational equations and P_z the fit's covariance; plus the density model's error in
-    the aerodynamic torque, (ε_D I⁻¹ M_a)² per axis, ε_D = ``drag_relative_sigma`` (the
-    magnetometer data fix q and ω, not the torque's variation along the interval: a model's ω̇
-    carries its torque error directly) (docs/METHODS.md, microaccelerations)."""
+def omega_dot_and_sigma(model: DynamicModel, fit, env, t_s, drag_relative_sigma=0.0):
+    """ω̇ [rad/s²] of an interval's solution at t_s and its 1-σ (n, 3): the fit's covariance P_z
+    through the motion equations, ∂ω̇/∂z = ∂f_ω/∂y · S(t) + ∂f_ω/∂θ with S(t) = ∂(q, ω)/∂z of the
+    variational equations, plus the aerodynamic torque's density-model error
+    (:func:`recon.dynamics.omega_dot_and_sigma`; NaN σ without a covariance)."""
     t = np.atleast_1d(np.asarray(t_s, float))
-    if fit.covariance is None:
-        return np.full((len(t), 3), np.nan)
     q, w = fit.state(t)
-    sens = fit.solution.sensitivity(t)  # (n, 7, 18)
-    theta = fit.point.theta
-    out = np.empty((len(t), 3))
-    for i, ti in enumerate(t):
-        _, a, b = dynamics.rhs(ti, np.concatenate([q[i], w[i]]), theta, model.body, env, jacobian=True)
-        jac = a[4:7] @ sens[i]
-        jac[:, Z_THETA] += b[4:7]
-        jac = jac[:, fit.free]
-        aero = b[4:7, dynamics.THETA_AERO] @ theta[dynamics.THETA_AERO]  # I⁻¹ M_a: M_a is linear in p
-        out[i] = np.sqrt(np.einsum("ik,kl,il->i", jac, fit.covariance, jac) + (drag_relative_sigma * aero) ** 2)
-    return out
+    theta_of_z = np.full(len(fit.free), -1)
+    theta_of_z[Z_THETA] = np.arange(dynamics.N_PARAM)
+    cov = fit.covariance if fit.covariance is not None else np.zeros((int(fit.free.sum()),) * 2)
+    sens = fit.solution.sensitivity(t)[..., fit.free]
+    wdot, sigma = dynamics.omega_dot_and_sigma(model.body, env, t, q, w, fit.point.theta, sens, cov, theta_of_z[fit.free],
+                                               drag_relative_sigma)
+    return wdot, (sigma if fit.covariance is not None else np.full_like(sigma, np.nan))
 
 
 def product(chain: Chain, *, step_s=10.0):
@@ -608,8 +600,8 @@ def product(chain: Chain, *, step_s=10.0):
     t_a, t_b = chain.bounds[0][0], chain.bounds[-1][1]
     t = np.arange(t_a, t_b + 1e-9, step_s)
     drag_sigma = float(seg.params.aerodynamics.drag_relative_sigma)
-    q, w, wd, sa, sw, swd = blended_state(fits, chain.bounds, t, lambda k, ts: omega_dot(model, fits[k], chain.envs[k], ts),
-                                          lambda k, ts: omega_dot_sigma(model, fits[k], chain.envs[k], ts, drag_sigma))
+    q, w, wd, sa, sw, swd = blended_state(fits, chain.bounds, t,
+                                          lambda k, ts: omega_dot_and_sigma(model, fits[k], chain.envs[k], ts, drag_sigma))
     data = attitude_series(t, q, w, sa, sw, chain.orbit, label="intervals blended across their overlaps")
     data["omega_dot"] = (("time", "axis"), wd, {"units": "rad s-2", "long_name": "absolute angular acceleration in body axes, "
                                                 "from the motion equations, blended across the overlaps (continuous)"})
